@@ -1,0 +1,106 @@
+"""`evalharness run`."""
+
+from __future__ import annotations
+
+import shlex
+import sys
+from pathlib import Path
+
+import click
+
+from evalharness.cli import EXIT_CODES
+
+
+def _split_tasks(value: str | None) -> list[str] | None:
+    if value is None:
+        return None
+    return [t.strip() for t in value.split(",") if t.strip()]
+
+
+@click.command(epilog=EXIT_CODES)
+@click.option("--policy", "policy_spec", required=True, metavar="SPEC",
+              help="plugin:NAME, package.module:attr or path/file.py:attr.")
+@click.option("--policy-arg", "policy_args", multiple=True, metavar="KEY=VALUE",
+              help="Argument for the policy factory (typed: 1, 0.5, true, \"text\").")
+@click.option("--checkpoint", type=str, default=None, metavar="PATH",
+              help="Checkpoint file or directory handed to the policy factory.")
+@click.option("--suite", required=True, metavar="NAME|FILE",
+              help="A built-in suite name (see `evalharness suites`) or a scenario .toml file.")
+@click.option("--tasks", default=None, metavar="A,B", help="Run only these tasks.")
+@click.option("--episodes", type=int, default=None, help="Override episodes (scenes) per task.")
+@click.option("--trials", type=int, default=None, help="Override trials per episode.")
+@click.option("--seed", type=int, default=None, help="Override the master seed.")
+@click.option("--workers", type=int, default=None,
+              help="Worker processes (default: number of cores).")
+@click.option("--trial-timeout", type=float, default=None, metavar="SECONDS",
+              help="Record a trial that runs longer as 'timeout'.")
+@click.option("--out", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Run file to write (default: runs/<suite>-<policy>-seed<seed>.mcap).")
+@click.option("--force", is_flag=True, help="Replace an existing output file.")
+@click.option("--quiet", is_flag=True, help="No progress bar.")
+def run(policy_spec: str, policy_args: tuple[str, ...], checkpoint: str | None, suite: str,
+        tasks: str | None, episodes: int | None, trials: int | None, seed: int | None,
+        workers: int | None, trial_timeout: float | None, out: Path | None, force: bool,
+        quiet: bool) -> None:
+    """Evaluate a policy on a suite: run every planned trial, record each to an MCAP run file,
+    and print per-task success rates with Wilson 95% intervals.
+
+    \b
+    Example:
+      evalharness run --policy plugin:oracle --suite metaworld-mt10 --episodes 2 --trials 3
+    """
+    from evalharness.errors import EvalHarnessError
+    from evalharness.policies.loader import parse_policy_args
+    from evalharness.report.summary import render_summary, summarize
+    from evalharness.runner import RunConfig, default_out, execute
+    from evalharness.scenarios import load_scenario
+
+    if workers is not None and workers < 1:
+        raise EvalHarnessError(f"--workers must be >= 1, got {workers}")
+    if trial_timeout is not None and trial_timeout <= 0:
+        raise EvalHarnessError(f"--trial-timeout must be > 0, got {trial_timeout}")
+    scenario = load_scenario(suite).narrow(_split_tasks(tasks), episodes, trials, seed)
+    cfg = RunConfig(
+        policy=policy_spec, policy_args=parse_policy_args(policy_args), checkpoint=checkpoint,
+        scenario=scenario, out=out or default_out(policy_spec, scenario), workers=workers,
+        trial_timeout=trial_timeout, force=force,
+        command=shlex.join(["evalharness", *sys.argv[1:]]),
+    )
+    progress = _Progress(scenario.n_trials, disable=quiet)
+    try:
+        records = execute(cfg, on_record=progress.update)
+    finally:
+        progress.close()
+    frame = _frame(records)
+    click.echo(f"{scenario.name}: {policy_spec}"
+               + (f" @ {checkpoint}" if checkpoint else "") + f", seed {scenario.seed}")
+    click.echo(render_summary(summarize(frame, scenario.task_names)))
+    click.echo(f"run file: {cfg.out} ({len(records)} trials)")
+
+
+def _frame(records: list) -> object:
+    from evalharness.record.reader import trials_frame
+
+    return trials_frame([r.to_json() for r in records])
+
+
+class _Progress:
+    """done/total, running success rate and ETA on stderr."""
+
+    def __init__(self, total: int, disable: bool) -> None:
+        from tqdm import tqdm
+
+        self.bar = tqdm(total=total, unit="trial", disable=disable, file=sys.stderr,
+                        dynamic_ncols=True, smoothing=0.1)
+        self.done = 0
+        self.successes = 0
+
+    def update(self, record: object) -> None:
+        self.done += 1
+        self.successes += bool(getattr(record, "success", False))
+        self.bar.set_postfix_str(f"success {100 * self.successes / self.done:.1f}%",
+                                 refresh=False)
+        self.bar.update(1)
+
+    def close(self) -> None:
+        self.bar.close()

@@ -1,0 +1,1 @@
+"""Where trials run. `local` (a process pool on this machine) is the default."""

@@ -1,0 +1,223 @@
+"""Local executor: N worker processes, each reusing its envs and its policy across trials.
+
+Outcomes do not depend on N or on scheduling: every trial is reset to its own scene and gets its
+own noise stream, and the scheduler only decides *where* a trial runs (it prefers to give a
+worker another trial of the task it already has an env for). A worker that dies (segfault, OOM
+kill) has its in-flight trial recorded as ``error`` and is replaced; a trial that exceeds the
+timeout is recorded as ``timeout`` and its worker is replaced.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import os
+import signal
+import time
+from collections import deque
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from multiprocessing.connection import Connection, wait
+from typing import Any
+
+from evalharness.errors import EvalHarnessError
+from evalharness.rollout import ERROR, TIMEOUT, TrialRecord, run_trial
+from evalharness.scenarios import Trial
+
+
+@dataclass(frozen=True)
+class WorkerSpec:
+    """Everything a worker process needs to build its suite adapter and policy."""
+
+    adapter: str
+    policy: str
+    checkpoint: str | None
+    policy_args: Mapping[str, Any]
+
+
+def _env_key(trial: Trial) -> tuple[str, str]:
+    return trial.key.task, json.dumps(dict(trial.options), sort_keys=True, default=str)
+
+
+def worker_main(conn: Connection, spec: WorkerSpec) -> None:
+    """Body of a worker process: build once, then run the trials it is sent until None."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C
+    from evalharness.policies.loader import build_policy
+    from evalharness.suites import load_adapter
+
+    try:
+        suite = load_adapter(spec.adapter)
+        policy = build_policy(spec.policy, spec.checkpoint, spec.policy_args)
+    except BaseException as exc:
+        conn.send(("fatal", f"{type(exc).__name__}: {exc}" if not isinstance(
+            exc, EvalHarnessError) else str(exc)))
+        return
+    conn.send(("ready", os.getpid()))
+    envs: dict[tuple[str, str], Any] = {}
+    try:
+        while True:
+            trial = conn.recv()
+            if trial is None:
+                break
+            key = _env_key(trial)
+            try:
+                if key not in envs:
+                    envs[key] = suite.make_env(trial.key.task, trial.options)
+            except Exception as exc:
+                record = TrialRecord.failed(trial, ERROR, f"env construction failed: "
+                                            f"{type(exc).__name__}: {exc}")
+            else:
+                record = run_trial(trial, envs[key], policy, spec.adapter)
+            conn.send(("result", record))
+    finally:
+        for env in envs.values():
+            try:
+                env.close()
+            except Exception:  # closing is best effort
+                pass
+        try:
+            policy.close()
+        except Exception:
+            pass
+
+
+class _Worker:
+    def __init__(self, ctx: Any, spec: WorkerSpec) -> None:
+        parent, child = ctx.Pipe()
+        self.conn: Connection = parent
+        self.process = ctx.Process(target=worker_main, args=(child, spec), daemon=True)
+        self.process.start()
+        child.close()
+        self.ready = False
+        self.trial: Trial | None = None
+        self.started = 0.0
+        self.last_task: str | None = None
+
+    def send(self, trial: Trial) -> None:
+        self.trial = trial
+        self.started = time.monotonic()
+        self.last_task = trial.key.task
+        self.conn.send(trial)
+
+    def kill(self) -> None:
+        if self.process.is_alive():
+            self.process.kill()
+        self.process.join(timeout=5)
+        self.conn.close()
+
+    def stop(self) -> None:
+        try:
+            self.conn.send(None)
+        except (BrokenPipeError, OSError):
+            pass
+        self.process.join(timeout=10)
+        if self.process.is_alive():
+            self.process.kill()
+            self.process.join(timeout=5)
+        self.conn.close()
+
+
+class _Queue:
+    """Pending trials per task, in plan order; hands a worker more of the task it has."""
+
+    def __init__(self, trials: Sequence[Trial]) -> None:
+        self.by_task: dict[str, deque[Trial]] = {}
+        for trial in trials:
+            self.by_task.setdefault(trial.key.task, deque()).append(trial)
+
+    def __len__(self) -> int:
+        return sum(len(q) for q in self.by_task.values())
+
+    def pop(self, last_task: str | None, busy_tasks: set[str]) -> Trial:
+        if last_task is not None and self.by_task.get(last_task):
+            return self.by_task[last_task].popleft()
+        nonempty = [t for t, q in self.by_task.items() if q]
+        free = [t for t in nonempty if t not in busy_tasks]
+        return self.by_task[(free or nonempty)[0]].popleft()
+
+
+class LocalExecutor:
+    """Run trials in `workers` processes; call `on_record` in the parent for each outcome, in
+    completion order. `on_record` may raise to stop the run (workers are then terminated)."""
+
+    def __init__(self, spec: WorkerSpec, workers: int | None = None,
+                 trial_timeout: float | None = None, start_method: str = "spawn") -> None:
+        self.spec = spec
+        self.workers = workers or os.cpu_count() or 1
+        if self.workers < 1:
+            raise EvalHarnessError(f"--workers must be >= 1, got {self.workers}")
+        self.trial_timeout = trial_timeout
+        self._ctx = mp.get_context(start_method)
+        self.deaths = 0
+
+    def run(self, trials: Sequence[Trial], on_record: Callable[[TrialRecord], None]) -> None:
+        queue = _Queue(trials)
+        pool = [_Worker(self._ctx, self.spec) for _ in range(min(self.workers, len(trials)))]
+        try:
+            self._loop(queue, pool, on_record)
+        except BaseException:
+            for worker in pool:
+                worker.kill()
+            raise
+        for worker in pool:
+            worker.stop()
+
+    def _loop(self, queue: _Queue, pool: list[_Worker],
+              on_record: Callable[[TrialRecord], None]) -> None:
+        while len(queue) or any(w.trial is not None for w in pool):
+            busy = {w.trial.key.task for w in pool if w.trial is not None}
+            for worker in pool:
+                if worker.ready and worker.trial is None and len(queue):
+                    trial = queue.pop(worker.last_task, busy)
+                    busy.add(trial.key.task)
+                    worker.send(trial)
+            waitables: list[Any] = [w.conn for w in pool] + [w.process.sentinel for w in pool]
+            timeout = self._next_deadline(pool)
+            ready = set(wait(waitables, timeout=timeout))
+            for index, worker in enumerate(pool):
+                if worker.conn in ready:
+                    try:
+                        kind, payload = worker.conn.recv()
+                    except (EOFError, OSError):
+                        pool[index] = self._replace(worker, on_record, "worker process died")
+                        continue
+                    if kind == "fatal":
+                        raise EvalHarnessError(f"worker could not start: {payload}")
+                    if kind == "ready":
+                        worker.ready = True
+                    elif kind == "result":
+                        worker.trial = None
+                        on_record(payload)
+                elif worker.process.sentinel in ready:
+                    pool[index] = self._replace(worker, on_record, "worker process died")
+                elif self._expired(worker):
+                    pool[index] = self._replace(
+                        worker, on_record, f"trial exceeded --trial-timeout {self.trial_timeout}s",
+                        status=TIMEOUT)
+
+    def _next_deadline(self, pool: list[_Worker]) -> float | None:
+        if self.trial_timeout is None:
+            return None
+        starts = [w.started for w in pool if w.trial is not None]
+        if not starts:
+            return None
+        return max(0.0, min(starts) + self.trial_timeout - time.monotonic()) + 0.01
+
+    def _expired(self, worker: _Worker) -> bool:
+        return (self.trial_timeout is not None and worker.trial is not None
+                and time.monotonic() - worker.started > self.trial_timeout)
+
+    def _replace(self, worker: _Worker, on_record: Callable[[TrialRecord], None], reason: str,
+                 status: str = ERROR) -> _Worker:
+        """Record the worker's in-flight trial as failed, and start a fresh worker."""
+        trial, started = worker.trial, worker.started
+        worker.kill()
+        code = worker.process.exitcode
+        self.deaths += 1
+        if trial is None and not worker.ready:
+            raise EvalHarnessError(f"worker process died while starting (exit code {code})")
+        replacement = _Worker(self._ctx, self.spec)
+        if trial is not None:
+            detail = reason if status == TIMEOUT else f"{reason} (exit code {code})"
+            on_record(TrialRecord.failed(trial, status, detail, time.monotonic() - started))
+        return replacement

@@ -1,0 +1,75 @@
+"""The policy contract.
+
+A policy plugin is a callable ``factory(checkpoint: str | None, **args) -> Policy`` (a class or a
+function). The harness builds one policy per worker process and reuses it across trials; it calls
+``reset(ctx)`` at the start of every trial, then ``act(obs)`` until the trial ends, then
+``close()`` once when the worker shuts down.
+
+Randomness: a policy must take all of its randomness from ``ctx.noise`` (a fresh
+``numpy.random.Generator`` per trial), or seed its own torch/jax generator from
+``ctx.noise_seed``. Then the same trial, policy and checkpoint always give the same actions, and
+two checkpoints evaluated on the same scenario see the same noise at the same trial (common random
+numbers), which is what makes paired tests powerful. Never use a global RNG.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class TrialContext:
+    """What a policy learns about the trial it is about to act in.
+
+    Attributes:
+        suite, task, episode, trial: the trial key.
+        adapter: the suite adapter running the trial ('metaworld', 'robosuite', ...).
+        instruction: the task's language prompt ('' when the suite has none).
+        scene_seed: seed of the scene (shared by all trials of the episode). Policies normally
+            ignore it; it is here for logging.
+        noise_seed: seed of this trial's noise stream.
+        noise: a Generator seeded from noise_seed, fresh for this trial. Draw all policy
+            randomness (diffusion initial noise, sampling, exploration noise) from it.
+        action_low, action_high: bounds of one action (shape (action_dim,)).
+        horizon: the maximum number of env steps of the trial.
+        options: the suite's per-task options (cameras, controller, ...), read-only.
+    """
+
+    suite: str
+    adapter: str
+    task: str
+    episode: int
+    trial: int
+    instruction: str
+    scene_seed: int
+    noise_seed: int
+    noise: np.random.Generator
+    action_low: np.ndarray
+    action_high: np.ndarray
+    horizon: int
+    options: Mapping[str, Any] = field(default_factory=dict)
+
+    @property
+    def action_dim(self) -> int:
+        return int(self.action_low.shape[0])
+
+
+@runtime_checkable
+class Policy(Protocol):
+    """What a policy implements. `act` may return one action of shape (action_dim,) or an
+    action chunk of shape (H, action_dim); a chunk is executed step by step until it is used up,
+    the task succeeds, or the horizon is reached, and then `act` is called again.
+
+    Optional: ``trial_metrics() -> dict[str, float]``, called at the end of every trial; its
+    values are recorded in the trial's ``metrics`` (e.g. a geometry-reconstruction error).
+    """
+
+    def reset(self, ctx: TrialContext) -> None: ...
+
+    def act(self, obs: Any) -> np.ndarray: ...
+
+    def close(self) -> None: ...

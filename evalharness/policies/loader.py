@@ -1,0 +1,166 @@
+"""Resolve a policy spec to a factory, without importing anything it does not name.
+
+Specs:
+* ``plugin:NAME`` -> entry point NAME in group ``evalharness.policies`` (built-ins included);
+* ``package.module:attr`` -> an importable attribute;
+* ``path/to/file.py:attr`` -> an attribute of a Python file that is not packaged.
+
+A plugin that fails to import is reported as broken with its error; it never breaks the CLI.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib
+import inspect
+import importlib.util
+import sys
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from importlib.metadata import entry_points
+from pathlib import Path
+from typing import Any
+
+from evalharness.errors import EvalHarnessError, did_you_mean
+
+GROUP = "evalharness.policies"
+
+PolicyFactory = Callable[..., Any]
+
+
+@dataclass(frozen=True)
+class PluginInfo:
+    name: str
+    target: str          # "module:attr"
+    distribution: str    # the installed package that registers it
+    status: str          # "ok" | "broken" | "unavailable"
+    detail: str = ""     # the import error, or the install hint
+
+
+def _entry_points() -> dict[str, Any]:
+    return {ep.name: ep for ep in entry_points(group=GROUP)}
+
+
+def list_plugins(check: bool = True) -> list[PluginInfo]:
+    """Every registered policy plugin; with check=True each is imported to report its status."""
+    infos = []
+    for name, ep in sorted(_entry_points().items()):
+        dist = ep.dist.name if ep.dist is not None else "?"
+        status, detail = "ok", ""
+        if check:
+            try:
+                factory = ep.load()
+                hint = getattr(factory, "unavailable_reason", None)
+                reason = hint() if callable(hint) else None
+                if reason:
+                    status, detail = "unavailable", reason
+            except Exception as exc:  # a broken plugin is reported, never raised
+                status, detail = "broken", f"{type(exc).__name__}: {exc}"
+        infos.append(PluginInfo(name, ep.value, dist, status, detail))
+    return infos
+
+
+def _load_file_attr(path_text: str, attr: str) -> Any:
+    path = Path(path_text)
+    if not path.is_file():
+        raise EvalHarnessError(f"policy file not found: {path_text}")
+    digest = hashlib.sha1(str(path.resolve()).encode()).hexdigest()[:12]
+    module_name = f"evalharness_user_policy_{digest}"
+    spec = importlib.util.spec_from_file_location(module_name, path)
+    if spec is None or spec.loader is None:
+        raise EvalHarnessError(f"cannot import policy file {path_text}")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[module_name] = module
+    try:
+        spec.loader.exec_module(module)
+    except Exception as exc:
+        raise EvalHarnessError(
+            f"policy file {path_text} failed to import: {type(exc).__name__}: {exc}"
+        ) from None
+    return _get_attr(module, attr, path_text)
+
+
+def _get_attr(module: Any, attr: str, where: str) -> Any:
+    obj = module
+    for part in attr.split("."):
+        if not hasattr(obj, part):
+            raise EvalHarnessError(f"{where} has no attribute {attr!r}")
+        obj = getattr(obj, part)
+    return obj
+
+
+def resolve_policy(spec: str) -> PolicyFactory:
+    """Turn a policy spec into its factory. Raises EvalHarnessError with a one-line reason."""
+    if spec.startswith("plugin:"):
+        name = spec.removeprefix("plugin:")
+        eps = _entry_points()
+        if name not in eps:
+            installed = ", ".join(sorted(eps)) or "none"
+            raise EvalHarnessError(
+                f"unknown policy plugin {name!r}{did_you_mean(name, eps)};"
+                f" installed plugins: {installed}"
+            )
+        try:
+            factory = eps[name].load()
+        except Exception as exc:
+            raise EvalHarnessError(
+                f"policy plugin {name!r} ({eps[name].value}) is broken:"
+                f" {type(exc).__name__}: {exc}"
+            ) from None
+        hint = getattr(factory, "unavailable_reason", None)
+        reason = hint() if callable(hint) else None
+        if reason:
+            raise EvalHarnessError(f"policy plugin {name!r} is unavailable: {reason}")
+        return factory
+    target, sep, attr = spec.rpartition(":")
+    if not sep or not target or not attr:
+        raise EvalHarnessError(
+            f"bad policy spec {spec!r}: use plugin:NAME, package.module:attr or path/file.py:attr"
+        )
+    if target.endswith(".py") or "/" in target:
+        factory = _load_file_attr(target, attr)
+    else:
+        try:
+            module = importlib.import_module(target)
+        except Exception as exc:
+            raise EvalHarnessError(
+                f"cannot import policy module {target!r}: {type(exc).__name__}: {exc}"
+            ) from None
+        factory = _get_attr(module, attr, target)
+    if not callable(factory):
+        raise EvalHarnessError(f"policy {spec!r} is not callable")
+    return factory
+
+
+def parse_policy_args(pairs: tuple[str, ...] | list[str]) -> dict[str, Any]:
+    """Parse ``key=value`` strings; values are typed as TOML scalars (1, 0.5, true, "x", [1,2])
+    and fall back to plain strings."""
+    import tomllib
+
+    args: dict[str, Any] = {}
+    for pair in pairs:
+        key, sep, raw = pair.partition("=")
+        key = key.strip()
+        if not sep or not key.isidentifier():
+            raise EvalHarnessError(f"bad --policy-arg {pair!r}: expected key=value")
+        try:
+            value = tomllib.loads(f"v = {raw}")["v"]
+        except tomllib.TOMLDecodeError:
+            value = raw
+        args[key] = value
+    return args
+
+
+def build_policy(
+    spec: str, checkpoint: str | None = None, args: Mapping[str, Any] | None = None
+) -> Any:
+    """Resolve and construct a policy: ``factory(checkpoint, **args)``."""
+    factory = resolve_policy(spec)
+    kwargs = dict(args or {})
+    try:
+        inspect.signature(factory).bind(checkpoint, **kwargs)
+    except TypeError as exc:
+        raise EvalHarnessError(f"policy {spec!r} rejected its arguments: {exc}") from None
+    except ValueError:  # no signature available (builtins): let the call decide
+        pass
+    return factory(checkpoint, **kwargs)

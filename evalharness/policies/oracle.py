@@ -1,0 +1,65 @@
+"""`plugin:oracle`: the benchmarks' scripted expert policies, with optional action noise.
+
+For Meta-World it wraps the expert of each task (``metaworld.policies.ENV_POLICY_MAP``).
+``noise_std`` adds i.i.d. Gaussian noise N(0, noise_std^2) to every action component, drawn from
+the trial's noise stream ``ctx.noise``, then clips to the action bounds: at 0 the oracle is the
+deterministic expert, and its success falls as the noise grows. Same trial, same noise_std ->
+same actions.
+"""
+
+from __future__ import annotations
+
+import warnings
+from typing import Any
+
+import numpy as np
+
+from evalharness.errors import EvalHarnessError
+from evalharness.policies import TrialContext
+
+
+def _metaworld_expert(task: str) -> Any:
+    from metaworld.policies import ENV_POLICY_MAP
+
+    if task not in ENV_POLICY_MAP:
+        raise EvalHarnessError(f"oracle: Meta-World has no scripted expert for {task!r}")
+    return ENV_POLICY_MAP[task]()
+
+
+_EXPERTS = {"metaworld": _metaworld_expert}
+
+
+class OraclePolicy:
+    """Scripted expert + Gaussian action noise from ``ctx.noise``."""
+
+    def __init__(self, checkpoint: str | None = None, noise_std: float = 0.0) -> None:
+        if not isinstance(noise_std, int | float) or noise_std < 0:
+            raise EvalHarnessError(f"oracle: noise_std must be a number >= 0, got {noise_std!r}")
+        self.noise_std = float(noise_std)
+        self._experts: dict[tuple[str, str], Any] = {}
+        self._expert: Any = None
+        self._ctx: TrialContext | None = None
+
+    def reset(self, ctx: TrialContext) -> None:
+        key = (ctx.adapter, ctx.task)
+        if key not in self._experts:
+            make = _EXPERTS.get(ctx.adapter)
+            if make is None:
+                raise EvalHarnessError(f"oracle: no scripted experts for adapter {ctx.adapter!r}")
+            self._experts[key] = make(ctx.task)
+        self._expert = self._experts[key]
+        if hasattr(self._expert, "reset"):
+            self._expert.reset()
+        self._ctx = ctx
+
+    def act(self, obs: Any) -> np.ndarray:
+        assert self._ctx is not None, "reset() must be called before act()"
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)  # Meta-World's "constants too high"
+            action = np.asarray(self._expert.get_action(obs), dtype=np.float64)
+        if self.noise_std > 0:
+            action = action + self._ctx.noise.normal(0.0, self.noise_std, size=action.shape)
+        return np.clip(action, self._ctx.action_low, self._ctx.action_high)
+
+    def close(self) -> None:
+        self._experts.clear()

@@ -1,0 +1,168 @@
+"""Reading run files, including truncated ones.
+
+The reader walks the file with MCAP's non-seeking stream reader, in file order, validating chunk
+CRCs. It stops at the first record it cannot trust (a truncated tail, a CRC mismatch, garbage)
+and returns every trial before it: a damaged file yields fewer trials, never a wrong one.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+from mcap.exceptions import InvalidMagic
+from mcap.records import Attachment, Channel, Footer, Header, Message, Metadata
+from mcap.stream_reader import StreamReader
+
+from evalharness import SCHEMA_VERSION
+from evalharness.errors import EvalHarnessError
+from evalharness.record.schema import (
+    MANIFEST_ATTACHMENT,
+    PROFILE,
+    RUN_METADATA,
+    SCENARIO_ATTACHMENT,
+    TRIAL_TOPIC,
+    check_trial,
+)
+
+BASE_COLUMNS = ["key", "suite", "task", "episode", "trial", "repeat", "scene_seed", "noise_seed",
+                "status", "success", "steps", "duration_s", "error"]
+
+
+@dataclass(frozen=True)
+class Run:
+    """A run file's content.
+
+    info: the run metadata (policy, checkpoint, suite, seeds, versions, ...).
+    trials: one row per recorded trial, columns BASE_COLUMNS + ``stage.<name>`` +
+        ``metric.<name>``; ``key`` is the string "suite/task/episode/trial".
+    complete: the file ended with a valid MCAP footer (the run was closed cleanly).
+    problem: why reading stopped early (truncation, corruption), or None.
+    """
+
+    path: Path
+    info: dict[str, Any]
+    trials: pd.DataFrame
+    scenario_text: str = ""
+    manifest: dict[str, Any] = field(default_factory=dict)
+    complete: bool = True
+    problem: str | None = None
+    records: tuple[dict[str, Any], ...] = ()
+
+    @property
+    def label(self) -> str:
+        return self.path.stem
+
+
+def _decode_info(metadata: dict[str, str], where: str) -> dict[str, Any]:
+    text = metadata.get("json", "")
+    if hashlib.sha256(text.encode()).hexdigest() != metadata.get("sha256"):
+        raise EvalHarnessError(f"{where}: run metadata is corrupted (digest mismatch)")
+    info = json.loads(text)
+    version = info.get("schema_version")
+    if version != SCHEMA_VERSION:
+        raise EvalHarnessError(
+            f"{where}: unsupported run-file schema version {version!r}"
+            f" (this evalharness reads version {SCHEMA_VERSION})"
+        )
+    return info
+
+
+def read_run(path: str | Path) -> Run:
+    """Read a run file (complete or truncated). Raises EvalHarnessError if it is not a run file
+    of a supported schema version."""
+    path = Path(path)
+    where = str(path)
+    try:
+        fh = open(path, "rb")  # noqa: SIM115
+    except OSError as exc:
+        raise EvalHarnessError(f"cannot open run file {where}: {exc.strerror}") from None
+    with fh:
+        return _read(fh, path, where)
+
+
+def _read(fh: Any, path: Path, where: str) -> Run:
+    info: dict[str, Any] | None = None
+    attachments: dict[str, bytes] = {}
+    trial_channels: set[int] = set()
+    records: list[dict[str, Any]] = []
+    seen: set[str] = set()
+    complete, problem = False, None
+    reader = StreamReader(fh, validate_crcs=True, record_size_limit=64 << 20)
+    try:
+        for index, record in enumerate(reader.records):
+            if index == 0:
+                if not isinstance(record, Header) or record.profile != PROFILE:
+                    raise EvalHarnessError(f"{where} is an MCAP file but not an evalharness run"
+                                           " file (wrong profile)")
+            elif index == 1 and not isinstance(record, Metadata):
+                raise EvalHarnessError(f"{where}: run metadata missing")
+            if isinstance(record, Metadata) and record.name == RUN_METADATA:
+                info = _decode_info(record.metadata, where)
+            elif isinstance(record, Attachment):
+                attachments[record.name] = bytes(record.data)
+            elif isinstance(record, Channel) and record.topic == TRIAL_TOPIC:
+                trial_channels.add(record.id)
+            elif isinstance(record, Message) and record.channel_id in trial_channels:
+                data = json.loads(record.data)
+                issue = check_trial(data)
+                if issue is not None:
+                    problem = f"invalid trial message ({issue}); stopped reading there"
+                    break
+                key = _key_string(data)
+                if key in seen:
+                    problem = f"duplicate trial {key}; stopped reading there"
+                    break
+                seen.add(key)
+                records.append(data)
+            elif isinstance(record, Footer):
+                complete = True
+    except InvalidMagic:
+        raise EvalHarnessError(f"{where} is not an MCAP file") from None
+    except EvalHarnessError:
+        raise
+    except Exception as exc:  # truncation or corruption: keep what was read before it
+        problem = f"file is truncated or damaged after {len(records)} trials ({type(exc).__name__})"
+    if info is None:
+        raise EvalHarnessError(f"{where}: no readable run metadata (not a run file, or damaged)")
+    manifest = {}
+    if MANIFEST_ATTACHMENT in attachments:
+        manifest = json.loads(attachments[MANIFEST_ATTACHMENT])
+    return Run(
+        path=path, info=info, trials=trials_frame(records),
+        scenario_text=attachments.get(SCENARIO_ATTACHMENT, b"").decode(errors="replace"),
+        manifest=manifest, complete=complete and problem is None, problem=problem,
+        records=tuple(records),
+    )
+
+
+def _key_string(data: dict[str, Any]) -> str:
+    k = data["key"]
+    key = f"{k['suite']}/{k['task']}/{k['episode']}/{k['trial']}"
+    repeat = data.get("repeat", 0)
+    return key if not repeat else f"{key}#{repeat}"
+
+
+def trials_frame(records: list[dict[str, Any]]) -> pd.DataFrame:
+    """Flatten decoded trial messages into a DataFrame sorted by (task, episode, trial)."""
+    rows = []
+    for data in records:
+        row = {
+            "key": _key_string(data), **data["key"], "repeat": data.get("repeat", 0),
+            "scene_seed": data["scene_seed"], "noise_seed": data["noise_seed"],
+            "status": data["status"], "success": data["success"], "steps": data["steps"],
+            "duration_s": data["duration_s"], "error": data["error"],
+        }
+        row.update({f"stage.{k}": v for k, v in data["stages"].items()})
+        row.update({f"metric.{k}": (float("nan") if v is None else v)
+                    for k, v in data["metrics"].items()})
+        rows.append(row)
+    frame = pd.DataFrame(rows, columns=None if rows else BASE_COLUMNS)
+    if rows:
+        frame = frame.sort_values(["task", "episode", "trial", "repeat"], kind="stable")
+        frame = frame.reset_index(drop=True)
+    return frame

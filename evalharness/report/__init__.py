@@ -1,0 +1,1 @@
+"""Rendering results: tables (terminal, Markdown, ...) and plots. No statistics here."""

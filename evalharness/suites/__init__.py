@@ -1,0 +1,124 @@
+"""The suite contract and the registry of adapters.
+
+A suite adapter knows one benchmark: its tasks, how to build an env for a task, how to reset that
+env to a trial's scene deterministically, and how to read success, stage flags and metrics.
+
+Determinism rule (tested for every built-in adapter): ``TaskEnv.reset(trial)`` must put the
+simulator in a state that depends only on the trial (its key and seeds), never on what the same
+env object did before. Adapters are imported lazily: `evalharness --help` never imports a
+simulator.
+"""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+from evalharness.errors import EvalHarnessError, did_you_mean
+from evalharness.scenarios import Trial
+
+
+@dataclass(frozen=True, slots=True)
+class StepResult:
+    """What the harness reads after every env step.
+
+    stages: flags reached at this step (e.g. {"grasped": True}); the rollout keeps, per flag,
+        whether it was ever reached during the trial.
+    metrics: numeric values; the rollout keeps the last value of each.
+    """
+
+    obs: Any
+    success: bool
+    stages: Mapping[str, bool] = field(default_factory=dict)
+    metrics: Mapping[str, float] = field(default_factory=dict)
+
+
+class TaskEnv(Protocol):
+    """One task's env, reused across the trials a worker runs."""
+
+    instruction: str
+    action_low: np.ndarray
+    action_high: np.ndarray
+    stage_names: tuple[str, ...]   # stage flags this task reports, in protocol order
+
+    def reset(self, trial: Trial) -> Any:
+        """Reset fully to the trial's scene; return the first observation."""
+        ...
+
+    def step(self, action: np.ndarray) -> StepResult: ...
+
+    def close(self) -> None: ...
+
+
+class Suite(Protocol):
+    """A benchmark adapter."""
+
+    adapter: str
+
+    def available_tasks(self) -> list[str]: ...
+
+    def make_env(self, task: str, options: Mapping[str, Any]) -> TaskEnv: ...
+
+    def versions(self) -> dict[str, str]:
+        """Versions of the simulator packages, recorded in run files."""
+        ...
+
+
+@dataclass(frozen=True)
+class AdapterInfo:
+    name: str
+    target: str
+    requires: str      # what to install
+    summary: str
+    requires_module: str  # the module whose presence makes the adapter available
+
+
+ADAPTERS: dict[str, AdapterInfo] = {
+    "metaworld": AdapterInfo(
+        "metaworld", "evalharness.suites.metaworld:MetaWorldSuite",
+        "pip install 'evalharness[metaworld]'", "Meta-World v3 (Sawyer, MuJoCo)",
+        "metaworld"),
+}
+
+
+def load_adapter(name: str) -> Suite:
+    """Import and construct a suite adapter. Raises EvalHarnessError with an install hint."""
+    info = ADAPTERS.get(name)
+    if info is None:
+        raise EvalHarnessError(
+            f"unknown suite adapter {name!r}{did_you_mean(name, ADAPTERS)};"
+            f" adapters: {', '.join(ADAPTERS)}"
+        )
+    module_name, _, attr = info.target.partition(":")
+    try:
+        module = importlib.import_module(module_name)
+        suite = getattr(module, attr)()
+    except ModuleNotFoundError as exc:
+        raise EvalHarnessError(
+            f"suite adapter {name!r} needs {exc.name!r}, which is not installed: {info.requires}"
+        ) from None
+    return suite
+
+
+def check_tasks(suite: Suite, tasks: list[str], suite_name: str) -> None:
+    """Refuse tasks the adapter does not know, with a did-you-mean hint."""
+    known = suite.available_tasks()
+    for task in tasks:
+        if task not in known:
+            raise EvalHarnessError(
+                f"suite {suite_name!r}: adapter {suite.adapter!r} has no task {task!r}"
+                f"{did_you_mean(task, known)}"
+            )
+
+
+def package_version(dist: str) -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version(dist)
+    except PackageNotFoundError:
+        return "not installed"

@@ -1,0 +1,111 @@
+"""Meta-World v3 adapter (gymnasium API, MuJoCo).
+
+Episode = a task variation: the object and goal placement (Meta-World's ``rand_vec``), drawn
+from the episode's scene seed exactly the way Meta-World draws it (``seeded_rand_vec`` with the
+env's ``np_random``, including its rejection loops), then frozen. Every reset runs
+``mj_resetData`` (inside gymnasium's MujocoEnv.reset), so no state survives from earlier trials.
+Observations are the 39-d goal-observable vector of the MT benchmarks.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+
+from evalharness.errors import EvalHarnessError
+from evalharness.scenarios import Trial
+from evalharness.seeding import generator
+from evalharness.suites import StepResult, package_version
+
+# Tasks whose `near_object` / `grasp_success` info entries are placeholders or distances, not
+# flags (read off metaworld 3.1.1's envs/sawyer_*_v3.py): those stages are not reported.
+_NO_APPROACH = {"reach-v3", "reach-wall-v3", "door-close-v3"}
+_NO_GRASP = {
+    "dial-turn-v3", "door-close-v3", "drawer-close-v3", "faucet-close-v3", "faucet-open-v3",
+    "handle-press-side-v3", "handle-press-v3", "plate-slide-back-side-v3",
+    "plate-slide-back-v3", "plate-slide-side-v3", "plate-slide-v3", "reach-v3",
+    "reach-wall-v3", "window-close-v3", "window-open-v3",
+}
+_OPTIONS = {"goal_observable"}
+
+
+def _default_instruction(task: str) -> str:
+    return task.removesuffix("-v3").replace("-", " ")
+
+
+class MetaWorldTaskEnv:
+    def __init__(self, task: str, options: Mapping[str, Any]) -> None:
+        from metaworld.env_dict import ALL_V3_ENVIRONMENTS
+
+        unknown = set(options) - _OPTIONS
+        if unknown:
+            raise EvalHarnessError(
+                f"metaworld: unknown option(s) {sorted(unknown)}; options are {sorted(_OPTIONS)}"
+            )
+        self.task = task
+        self._env = ALL_V3_ENVIRONMENTS[task]()
+        self._env._partially_observable = not bool(options.get("goal_observable", True))
+        try:  # recompute the observation space after changing observability
+            del self._env.sawyer_observation_space
+        except AttributeError:
+            pass
+        self._env._set_task_called = True
+        self.instruction = _default_instruction(task)
+        self.action_low = np.asarray(self._env.action_space.low, dtype=np.float64)
+        self.action_high = np.asarray(self._env.action_space.high, dtype=np.float64)
+        stages = []
+        if task not in _NO_APPROACH:
+            stages.append("near_object")
+        if task not in _NO_GRASP:
+            stages.append("grasped")
+        self.stage_names = tuple(stages)
+
+    def reset(self, trial: Trial) -> np.ndarray:
+        env = self._env
+        env.max_path_length = trial.horizon
+        env._freeze_rand_vec = False
+        env.seeded_rand_vec = True
+        env.np_random = generator(trial.seeds.scene)
+        obs, _ = env.reset()
+        env._freeze_rand_vec = True
+        return obs
+
+    def step(self, action: np.ndarray) -> StepResult:
+        obs, _reward, _terminated, _truncated, info = self._env.step(
+            np.asarray(action, dtype=np.float32)
+        )
+        stages = {}
+        if "near_object" in self.stage_names:
+            stages["near_object"] = bool(info["near_object"])
+        if "grasped" in self.stage_names:
+            stages["grasped"] = bool(info["grasp_success"])
+        return StepResult(
+            obs=obs,
+            success=bool(info["success"]),
+            stages=stages,
+            metrics={"obj_to_target": float(info.get("obj_to_target", np.nan))},
+        )
+
+    def close(self) -> None:
+        self._env.close()
+
+
+class MetaWorldSuite:
+    adapter = "metaworld"
+
+    def __init__(self) -> None:
+        import metaworld  # noqa: F401  (ModuleNotFoundError -> install hint in load_adapter)
+
+    def available_tasks(self) -> list[str]:
+        from metaworld.env_dict import ALL_V3_ENVIRONMENTS
+
+        return list(ALL_V3_ENVIRONMENTS)
+
+    def make_env(self, task: str, options: Mapping[str, Any]) -> MetaWorldTaskEnv:
+        return MetaWorldTaskEnv(task, options)
+
+    def versions(self) -> dict[str, str]:
+        return {"metaworld": package_version("metaworld"), "mujoco": package_version("mujoco"),
+                "gymnasium": package_version("gymnasium")}

@@ -1,0 +1,1 @@
+"""The built-in scenario files, installed as the package evalharness.scenarios_data."""
