@@ -96,7 +96,16 @@ def run_info(cfg: RunConfig, suite: Suite) -> dict[str, Any]:
     }
 
 
-def prepare(cfg: RunConfig) -> tuple[Suite, list[Trial], dict[str, Any]]:
+@dataclass(frozen=True)
+class PreparedRun:
+    """A validated run, ready to execute: the planned trials and the run file's metadata."""
+
+    cfg: RunConfig
+    trials: list[Trial]
+    info: dict[str, Any]
+
+
+def prepare(cfg: RunConfig) -> PreparedRun:
     """Validate everything a run needs before any trial starts; raise EvalHarnessError."""
     from evalharness.policies.loader import build_policy
 
@@ -105,14 +114,16 @@ def prepare(cfg: RunConfig) -> tuple[Suite, list[Trial], dict[str, Any]]:
     check_tasks(suite, cfg.scenario.task_names, cfg.scenario.name)
     policy = build_policy(cfg.policy, cfg.checkpoint, cfg.policy_args)  # fail fast on bad args
     policy.close()
-    return suite, cfg.scenario.trials(cfg.repeat), run_info(cfg, suite)
-
-
-def execute(cfg: RunConfig, on_record: Callable[[TrialRecord], None] | None = None
-            ) -> list[TrialRecord]:
-    """Run every planned trial of `cfg`, writing each to `cfg.out` as it finishes."""
-    suite, trials, info = prepare(cfg)
+    info = run_info(cfg, suite)
     info["command"] = cfg.command or " ".join(sys.argv)
+    return PreparedRun(cfg, cfg.scenario.trials(cfg.repeat), info)
+
+
+def execute(run: RunConfig | PreparedRun,
+            on_record: Callable[[TrialRecord], None] | None = None) -> list[TrialRecord]:
+    """Run every planned trial, writing each to the run file as it finishes."""
+    prepared = run if isinstance(run, PreparedRun) else prepare(run)
+    cfg, trials, info = prepared.cfg, prepared.trials, prepared.info
     spec = WorkerSpec(cfg.scenario.adapter, cfg.policy, cfg.checkpoint, dict(cfg.policy_args))
     log_times = {t.key: t.log_time for t in trials}
     records: list[TrialRecord] = []

@@ -52,7 +52,7 @@ def run(policy_spec: str, policy_args: tuple[str, ...], checkpoint: str | None, 
     from evalharness.errors import EvalHarnessError
     from evalharness.policies.loader import parse_policy_args
     from evalharness.report.summary import render_summary, summarize
-    from evalharness.runner import RunConfig, default_out, execute
+    from evalharness.runner import RunConfig, default_out, execute, prepare
     from evalharness.scenarios import load_scenario
 
     if workers is not None and workers < 1:
@@ -66,9 +66,10 @@ def run(policy_spec: str, policy_args: tuple[str, ...], checkpoint: str | None, 
         trial_timeout=trial_timeout, force=force,
         command=shlex.join(["evalharness", *sys.argv[1:]]),
     )
+    prepared = prepare(cfg)
     progress = _Progress(scenario.n_trials, disable=quiet)
     try:
-        records = execute(cfg, on_record=progress.update)
+        records = execute(prepared, on_record=progress.update)
     finally:
         progress.close()
     frame = _frame(records)

@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 import pandas as pd
+from mcap.writer import MCAP0_MAGIC
 from mcap.exceptions import InvalidMagic
 from mcap.records import Attachment, Channel, Footer, Header, Message, Metadata
 from mcap.stream_reader import StreamReader
@@ -82,6 +83,9 @@ def read_run(path: str | Path) -> Run:
     except OSError as exc:
         raise EvalHarnessError(f"cannot open run file {where}: {exc.strerror}") from None
     with fh:
+        if fh.read(len(MCAP0_MAGIC)) != MCAP0_MAGIC:
+            raise EvalHarnessError(f"{where} is not an MCAP file")
+        fh.seek(0)
         return _read(fh, path, where)
 
 
