@@ -45,24 +45,41 @@ class TrialRecord:
     def to_json(self) -> dict[str, Any]:
         data = asdict(self)
         data["key"] = asdict(self.key)
-        data["metrics"] = {k: (None if isinstance(v, float) and not math.isfinite(v) else v)
-                           for k, v in self.metrics.items()}
+        data["metrics"] = {
+            k: (None if isinstance(v, float) and not math.isfinite(v) else v)
+            for k, v in self.metrics.items()
+        }
         return data
 
     @classmethod
     def failed(cls, trial: Trial, status: str, error: str, duration_s: float = 0.0) -> TrialRecord:
-        return cls(key=trial.key, scene_seed=trial.seeds.scene, noise_seed=trial.seeds.noise,
-                   status=status, success=False, error=error, duration_s=duration_s,
-                   repeat=trial.repeat)
+        return cls(
+            key=trial.key,
+            scene_seed=trial.seeds.scene,
+            noise_seed=trial.seeds.noise,
+            status=status,
+            success=False,
+            error=error,
+            duration_s=duration_s,
+            repeat=trial.repeat,
+        )
 
 
 def make_context(trial: Trial, env: TaskEnv, adapter: str) -> TrialContext:
     return TrialContext(
-        suite=trial.key.suite, adapter=adapter, task=trial.key.task, episode=trial.key.episode,
-        trial=trial.key.trial, instruction=trial.instruction or env.instruction,
-        scene_seed=trial.seeds.scene, noise_seed=trial.seeds.noise,
-        noise=generator(trial.seeds.noise), action_low=env.action_low,
-        action_high=env.action_high, horizon=trial.horizon, options=trial.options,
+        suite=trial.key.suite,
+        adapter=adapter,
+        task=trial.key.task,
+        episode=trial.key.episode,
+        trial=trial.key.trial,
+        instruction=trial.instruction or env.instruction,
+        scene_seed=trial.seeds.scene,
+        noise_seed=trial.seeds.noise,
+        noise=generator(trial.seeds.noise),
+        action_low=env.action_low,
+        action_high=env.action_high,
+        horizon=trial.horizon,
+        options=trial.options,
     )
 
 
@@ -114,7 +131,14 @@ def run_trial(trial: Trial, env: TaskEnv, policy: Any, adapter: str) -> TrialRec
             text += f" (at {tb[-1].filename}:{tb[-1].lineno})"
         return TrialRecord.failed(trial, ERROR, text, time.perf_counter() - start)
     return TrialRecord(
-        key=trial.key, scene_seed=trial.seeds.scene, noise_seed=trial.seeds.noise, status=OK,
-        success=success, stages=stages, metrics=metrics, steps=steps,
-        duration_s=time.perf_counter() - start, repeat=trial.repeat,
+        key=trial.key,
+        scene_seed=trial.seeds.scene,
+        noise_seed=trial.seeds.noise,
+        status=OK,
+        success=success,
+        stages=stages,
+        metrics=metrics,
+        steps=steps,
+        duration_s=time.perf_counter() - start,
+        repeat=trial.repeat,
     )

@@ -64,7 +64,8 @@ def check_output(out: Path, force: bool) -> None:
     if out.exists() and not force:
         raise EvalHarnessError(
             f"output file {out} already exists; pass --resume to continue it or --force to"
-            " replace it")
+            " replace it"
+        )
     parent = out.parent if str(out.parent) else Path(".")
     try:
         parent.mkdir(parents=True, exist_ok=True)
@@ -79,18 +80,31 @@ def run_info(cfg: RunConfig, suite: Suite) -> dict[str, Any]:
     return {
         "schema_version": SCHEMA_VERSION,
         "harness_version": __version__,
-        "policy": {"spec": cfg.policy, "args": dict(cfg.policy_args),
-                   "checkpoint": cfg.checkpoint,
-                   "checkpoint_digest": checkpoint_digest(cfg.checkpoint)},
-        "suite": {"name": sc.name, "adapter": sc.adapter, "source": sc.source_name,
-                  "manifest_digest": sc.manifest_digest, "file_digest": sc.file_digest,
-                  "overrides": dict(sc.overrides), "tasks": sc.task_names,
-                  "n_trials": sc.n_trials},
+        "policy": {
+            "spec": cfg.policy,
+            "args": dict(cfg.policy_args),
+            "checkpoint": cfg.checkpoint,
+            "checkpoint_digest": checkpoint_digest(cfg.checkpoint),
+        },
+        "suite": {
+            "name": sc.name,
+            "adapter": sc.adapter,
+            "source": sc.source_name,
+            "manifest_digest": sc.manifest_digest,
+            "file_digest": sc.file_digest,
+            "overrides": dict(sc.overrides),
+            "tasks": sc.task_names,
+            "n_trials": sc.n_trials,
+        },
         "seed": sc.seed,
         "repeat": cfg.repeat,
         "command": cfg.command,
-        "versions": {"python": platform.python_version(), "numpy": package_version("numpy"),
-                     "mcap": package_version("mcap"), **suite.versions()},
+        "versions": {
+            "python": platform.python_version(),
+            "numpy": package_version("numpy"),
+            "mcap": package_version("mcap"),
+            **suite.versions(),
+        },
         "host": platform.node(),
         "started_at": datetime.now(UTC).isoformat(timespec="seconds"),
     }
@@ -119,8 +133,9 @@ def prepare(cfg: RunConfig) -> PreparedRun:
     return PreparedRun(cfg, cfg.scenario.trials(cfg.repeat), info)
 
 
-def execute(run: RunConfig | PreparedRun,
-            on_record: Callable[[TrialRecord], None] | None = None) -> list[TrialRecord]:
+def execute(
+    run: RunConfig | PreparedRun, on_record: Callable[[TrialRecord], None] | None = None
+) -> list[TrialRecord]:
     """Run every planned trial, writing each to the run file as it finishes."""
     prepared = run if isinstance(run, PreparedRun) else prepare(run)
     cfg, trials, info = prepared.cfg, prepared.trials, prepared.info

@@ -33,8 +33,17 @@ from typing import Any
 from evalharness.errors import EvalHarnessError, did_you_mean
 from evalharness.seeding import TrialSeeds, trial_seeds
 
-_TOP_KEYS = {"name", "adapter", "description", "seed", "episodes", "trials", "horizon",
-             "options", "tasks"}
+_TOP_KEYS = {
+    "name",
+    "adapter",
+    "description",
+    "seed",
+    "episodes",
+    "trials",
+    "horizon",
+    "options",
+    "tasks",
+}
 _TASK_KEYS = {"name", "episodes", "trials", "horizon", "options", "instruction"}
 _REQUIRED = ("name", "adapter", "seed", "episodes", "trials", "horizon", "tasks")
 
@@ -59,7 +68,7 @@ class Trial:
     key: TrialKey
     seeds: TrialSeeds
     horizon: int
-    task_index: int          # position of the task in the scenario file (stable under --tasks)
+    task_index: int  # position of the task in the scenario file (stable under --tasks)
     options: Mapping[str, Any] = field(default_factory=dict)
     instruction: str | None = None
     repeat: int = 0
@@ -132,8 +141,13 @@ class Scenario:
             "seed": self.seed,
             "options": dict(self.options),
             "tasks": [
-                {"name": t.name, "episodes": t.episodes, "trials": t.trials,
-                 "horizon": t.horizon, "options": dict(t.options)}
+                {
+                    "name": t.name,
+                    "episodes": t.episodes,
+                    "trials": t.trials,
+                    "horizon": t.horizon,
+                    "options": dict(t.options),
+                }
                 for t in self.tasks
             ],
         }
@@ -171,7 +185,10 @@ class Scenario:
         for label, value in (("episodes", episodes), ("trials", trials)):
             if value is not None:
                 _check_int(label, value, minimum=1)
-                specs = [replace(s, **{label: value}) for s in specs]
+                specs = [
+                    replace(s, episodes=value) if label == "episodes" else replace(s, trials=value)
+                    for s in specs
+                ]
                 overrides[label] = value
         new_seed = self.seed
         if seed is not None:
@@ -218,8 +235,9 @@ def parse_scenario(text: str, source_name: str = "<string>") -> Scenario:
         if not isinstance(data[key], str) or not data[key]:
             raise EvalHarnessError(f"{source_name}: {key} must be a non-empty string")
     seed = _check_int(f"{source_name}: seed", data["seed"], 0)
-    defaults = {k: _check_int(f"{source_name}: {k}", data[k], 1)
-                for k in ("episodes", "trials", "horizon")}
+    defaults = {
+        k: _check_int(f"{source_name}: {k}", data[k], 1) for k in ("episodes", "trials", "horizon")
+    }
     options = _check_table(f"{source_name}: options", data.get("options", {}))
     raw_tasks = data["tasks"]
     if not isinstance(raw_tasks, list) or not raw_tasks:
@@ -240,13 +258,24 @@ def parse_scenario(text: str, source_name: str = "<string>") -> Scenario:
         instruction = raw.get("instruction")
         if instruction is not None and not isinstance(instruction, str):
             raise EvalHarnessError(f"{where}.instruction must be a string")
-        specs.append(TaskSpec(name=name, index=index, instruction=instruction,
-                              options=_check_table(f"{where}.options", raw.get("options", {})),
-                              **values))
+        specs.append(
+            TaskSpec(
+                name=name,
+                index=index,
+                instruction=instruction,
+                options=_check_table(f"{where}.options", raw.get("options", {})),
+                **values,
+            )
+        )
     return Scenario(
-        name=data["name"], adapter=data["adapter"], seed=seed, tasks=tuple(specs),
-        description=str(data.get("description", "")), options=options,
-        source_text=text, source_name=source_name,
+        name=data["name"],
+        adapter=data["adapter"],
+        seed=seed,
+        tasks=tuple(specs),
+        description=str(data.get("description", "")),
+        options=options,
+        source_text=text,
+        source_name=source_name,
     )
 
 

@@ -21,26 +21,34 @@ def test_plugin_spec_resolves_builtin_and_third_party():
 def test_module_and_file_specs(tmp_path):
     assert resolve_policy("evalharness.policies.oracle:OraclePolicy") is OraclePolicy
     path = tmp_path / "mine.py"
-    path.write_text(textwrap.dedent("""
+    path.write_text(
+        textwrap.dedent("""
         class Mine:
             def __init__(self, checkpoint=None, gain=1.0):
                 self.checkpoint, self.gain = checkpoint, gain
             def reset(self, ctx): pass
             def act(self, obs): return [0, 0, 0, 0]
             def close(self): pass
-    """))
+    """)
+    )
     policy = build_policy(f"{path}:Mine", "ck.pt", {"gain": 2.5})
     assert (policy.checkpoint, policy.gain) == ("ck.pt", 2.5)
 
 
-@pytest.mark.parametrize("spec,message", [
-    ("plugin:oracel", "unknown policy plugin 'oracel' (did you mean 'oracle'?); installed plugins:"),
-    ("plugin:testplugin_broken", "is broken: ImportError"),
-    ("oracle", "bad policy spec 'oracle'"),
-    ("no_such_module_xyz:Policy", "cannot import policy module 'no_such_module_xyz'"),
-    ("evalharness.policies.oracle:Nope", "has no attribute 'Nope'"),
-    ("missing/file.py:Policy", "policy file not found"),
-])
+@pytest.mark.parametrize(
+    "spec,message",
+    [
+        (
+            "plugin:oracel",
+            "unknown policy plugin 'oracel' (did you mean 'oracle'?); installed plugins:",
+        ),
+        ("plugin:testplugin_broken", "is broken: ImportError"),
+        ("oracle", "bad policy spec 'oracle'"),
+        ("no_such_module_xyz:Policy", "cannot import policy module 'no_such_module_xyz'"),
+        ("evalharness.policies.oracle:Nope", "has no attribute 'Nope'"),
+        ("missing/file.py:Policy", "policy file not found"),
+    ],
+)
 def test_bad_specs(spec, message):
     with pytest.raises(EvalHarnessError) as info:
         resolve_policy(spec)
@@ -70,7 +78,13 @@ def test_bad_arguments():
 
 def test_policy_args_are_typed():
     assert parse_policy_args(["a=1", "b=0.5", "c=true", 'd="x y"', "e=plain", "f=[1, 2]"]) == {
-        "a": 1, "b": 0.5, "c": True, "d": "x y", "e": "plain", "f": [1, 2]}
+        "a": 1,
+        "b": 0.5,
+        "c": True,
+        "d": "x y",
+        "e": "plain",
+        "f": [1, 2],
+    }
     with pytest.raises(EvalHarnessError, match="expected key=value"):
         parse_policy_args(["novalue"])
 

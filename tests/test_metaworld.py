@@ -65,7 +65,12 @@ def test_trial_outcome_is_independent_of_history(suite, plan):
     backward = [run_trial(t, env2, policy, "metaworld") for t in reversed(trials)][::-1]
     for a, b in zip(forward, backward, strict=True):
         assert a.status == b.status == "ok"
-        assert (a.success, a.steps, a.stages, a.metrics) == (b.success, b.steps, b.stages, b.metrics)
+        assert (a.success, a.steps, a.stages, a.metrics) == (
+            b.success,
+            b.steps,
+            b.stages,
+            b.metrics,
+        )
 
 
 def test_stage_flags_and_instruction(suite, plan):
@@ -79,9 +84,11 @@ def test_stage_flags_and_instruction(suite, plan):
 
 
 def test_oracle_noise_lowers_success_and_is_reproducible(suite):
-    sc = parse_scenario(SCENARIO.replace("episodes = 3", "episodes = 4").replace(
-        "horizon = 60", "horizon = 150").replace("trials = 2", "trials = 3")).narrow(
-        tasks=["pick-place-v3"])
+    sc = parse_scenario(
+        SCENARIO.replace("episodes = 3", "episodes = 4")
+        .replace("horizon = 60", "horizon = 150")
+        .replace("trials = 2", "trials = 3")
+    ).narrow(tasks=["pick-place-v3"])
     env = suite.make_env("pick-place-v3", {})
 
     def rates(noise):

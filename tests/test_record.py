@@ -1,16 +1,19 @@
 import json
 
 import pytest
+from helpers import write_run
 
 from evalharness.errors import EvalHarnessError
 from evalharness.record.reader import read_run
-from helpers import write_run
 
 
 def outcome(trial):
-    return ((trial.key.episode + trial.key.trial) % 2 == 0,
-            "error" if (trial.key.task, trial.key.episode, trial.key.trial) == ("push-v3", 2, 3)
-            else "ok")
+    return (
+        (trial.key.episode + trial.key.trial) % 2 == 0,
+        "error"
+        if (trial.key.task, trial.key.episode, trial.key.trial) == ("push-v3", 2, 3)
+        else "ok",
+    )
 
 
 def test_roundtrip(tmp_path):
@@ -39,8 +42,10 @@ def test_log_times_come_from_the_key(tmp_path):
     path = tmp_path / "run.mcap"
     write_run(path, outcome)
     with open(path, "rb") as fh:
-        times = [(m.log_time, json.loads(m.data)["key"]["trial"])
-                 for _, _, m in make_reader(fh).iter_messages()]
+        times = [
+            (m.log_time, json.loads(m.data)["key"]["trial"])
+            for _, _, m in make_reader(fh).iter_messages()
+        ]
     assert len({t for t, _ in times}) == 24
     second = tmp_path / "again.mcap"
     write_run(second, outcome)

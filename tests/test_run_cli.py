@@ -14,15 +14,18 @@ ORACLE = ["--policy", "plugin:oracle", "--policy-arg", "noise_std=0.8", "--suite
 
 def outcomes(path):
     frame = read_run(path).trials
-    return {row.key: (bool(row.success), int(row.steps), row.status)
-            for row in frame.itertuples()}
+    return {row.key: (bool(row.success), int(row.steps), row.status) for row in frame.itertuples()}
 
 
 @pytest.fixture(scope="module")
 def two_worker_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("runs") / "w2.mcap"
-    proc = subprocess.run([sys.executable, "-m", "evalharness", "run", *ORACLE, "--workers", "2",
-                           "--out", str(out)], capture_output=True, text=True, timeout=600)
+    proc = subprocess.run(
+        [sys.executable, "-m", "evalharness", "run", *ORACLE, "--workers", "2", "--out", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert proc.returncode == 0, proc.stderr
     return out, proc
 
@@ -31,10 +34,13 @@ def test_run_writes_every_trial_and_prints_the_table(two_worker_run):
     out, proc = two_worker_run
     run = read_run(out)
     assert run.complete and len(run.trials) == 8 == run.info["suite"]["n_trials"]
-    assert sorted(run.trials["key"]) == sorted(
-        str(t.key) for t in load_scenario("smoke").trials())
-    assert run.info["policy"] == {"spec": "plugin:oracle", "args": {"noise_std": 0.8},
-                                  "checkpoint": None, "checkpoint_digest": None}
+    assert sorted(run.trials["key"]) == sorted(str(t.key) for t in load_scenario("smoke").trials())
+    assert run.info["policy"] == {
+        "spec": "plugin:oracle",
+        "args": {"noise_std": 0.8},
+        "checkpoint": None,
+        "checkpoint_digest": None,
+    }
     for task in ("reach-v3", "drawer-close-v3", "Average"):
         assert task in proc.stdout
     assert "95% CI (Wilson)" in proc.stdout and "run file:" in proc.stdout
@@ -53,15 +59,29 @@ def test_outcomes_do_not_depend_on_workers_or_order(two_worker_run, tmp_path, cl
     got = {}
     spec = WorkerSpec("metaworld", "plugin:oracle", None, {"noise_std": 0.8})
     LocalExecutor(spec, workers=2).run(
-        trials, lambda r: got.__setitem__(str(r.key), (r.success, r.steps, r.status)))
+        trials, lambda r: got.__setitem__(str(r.key), (r.success, r.steps, r.status))
+    )
     assert got == reference
 
 
 def test_a_trial_alone_matches_the_full_run(two_worker_run, tmp_path, cli):
     out2, _ = two_worker_run
     alone = tmp_path / "alone.mcap"
-    proc = cli("run", *ORACLE, "--tasks", "drawer-close-v3", "--episodes", "2", "--trials", "1",
-               "--workers", "1", "--out", str(alone), "--quiet")
+    proc = cli(
+        "run",
+        *ORACLE,
+        "--tasks",
+        "drawer-close-v3",
+        "--episodes",
+        "2",
+        "--trials",
+        "1",
+        "--workers",
+        "1",
+        "--out",
+        str(alone),
+        "--quiet",
+    )
     assert proc.returncode == 0, proc.stderr
     full = outcomes(out2)
     single = outcomes(alone)
@@ -69,13 +89,30 @@ def test_a_trial_alone_matches_the_full_run(two_worker_run, tmp_path, cli):
     for key, value in single.items():
         assert full[key] == value
     assert read_run(alone).info["suite"]["overrides"] == {
-        "tasks": ["drawer-close-v3"], "episodes": 2, "trials": 1}
+        "tasks": ["drawer-close-v3"],
+        "episodes": 2,
+        "trials": 1,
+    }
 
 
 def test_third_party_plugin_end_to_end(tmp_path, cli):
     out = tmp_path / "tp.mcap"
-    proc = cli("run", "--policy", "plugin:testplugin_noise", "--policy-arg", "scale=0.2",
-               "--suite", "smoke", "--episodes", "1", "--trials", "1", "--out", str(out), "--quiet")
+    proc = cli(
+        "run",
+        "--policy",
+        "plugin:testplugin_noise",
+        "--policy-arg",
+        "scale=0.2",
+        "--suite",
+        "smoke",
+        "--episodes",
+        "1",
+        "--trials",
+        "1",
+        "--out",
+        str(out),
+        "--quiet",
+    )
     assert proc.returncode == 0, proc.stderr
     frame = read_run(out).trials
     assert len(frame) == 2 and (frame["status"] == "ok").all()
@@ -84,22 +121,27 @@ def test_third_party_plugin_end_to_end(tmp_path, cli):
 
 
 def test_help_does_not_import_simulators():
-    code = ("import sys\nfrom evalharness.cli import cli\n"
-            "try:\n    cli.main(['--help'], standalone_mode=False)\nexcept SystemExit:\n    pass\n"
-            "heavy = [m for m in ('mujoco', 'metaworld', 'robosuite', 'torch', 'pandas') "
-            "if m in sys.modules]\nassert not heavy, heavy\nprint('light')")
+    code = (
+        "import sys\nfrom evalharness.cli import cli\n"
+        "try:\n    cli.main(['--help'], standalone_mode=False)\nexcept SystemExit:\n    pass\n"
+        "heavy = [m for m in ('mujoco', 'metaworld', 'robosuite', 'torch', 'pandas') "
+        "if m in sys.modules]\nassert not heavy, heavy\nprint('light')"
+    )
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert proc.returncode == 0 and "light" in proc.stdout, proc.stderr
 
 
-@pytest.mark.parametrize("args,message", [
-    (["--suite", "nosuch"], "unknown suite 'nosuch'"),
-    (["--suite", "smoke", "--tasks", "reach-v9"], "unknown task 'reach-v9'"),
-    (["--suite", "smoke", "--trials", "-2"], "trials must be >= 1"),
-    (["--suite", "smoke", "--workers", "0"], "--workers must be >= 1"),
-    (["--suite", "smoke", "--policy-arg", "noise_std=-1"], "noise_std must be a number >= 0"),
-    (["--suite", "smoke", "--checkpoint", "/nonexistent/ck.pt"], "checkpoint not found"),
-])
+@pytest.mark.parametrize(
+    "args,message",
+    [
+        (["--suite", "nosuch"], "unknown suite 'nosuch'"),
+        (["--suite", "smoke", "--tasks", "reach-v9"], "unknown task 'reach-v9'"),
+        (["--suite", "smoke", "--trials", "-2"], "trials must be >= 1"),
+        (["--suite", "smoke", "--workers", "0"], "--workers must be >= 1"),
+        (["--suite", "smoke", "--policy-arg", "noise_std=-1"], "noise_std must be a number >= 0"),
+        (["--suite", "smoke", "--checkpoint", "/nonexistent/ck.pt"], "checkpoint not found"),
+    ],
+)
 def test_bad_input_exits_2_with_one_line(args, message, tmp_path, cli):
     proc = cli("run", "--policy", "plugin:oracle", *args, "--out", str(tmp_path / "x.mcap"))
     assert proc.returncode == 2, proc.stderr

@@ -18,11 +18,15 @@ def _h(task):
 
 
 def test_seeds_follow_the_documented_derivation():
-    assert seeding.scene_seed(42, "pick-place-v3", 3) == _reference_seed(42, (0, _h("pick-place-v3"), 3))
+    assert seeding.scene_seed(42, "pick-place-v3", 3) == _reference_seed(
+        42, (0, _h("pick-place-v3"), 3)
+    )
     assert seeding.noise_seed(42, "pick-place-v3", 3, 7) == _reference_seed(
-        42, (1, _h("pick-place-v3"), 3, 7, 0))
+        42, (1, _h("pick-place-v3"), 3, 7, 0)
+    )
     assert seeding.noise_seed(42, "reach-v3", 0, 0, repeat=4) == _reference_seed(
-        42, (1, _h("reach-v3"), 0, 0, 4))
+        42, (1, _h("reach-v3"), 0, 0, 4)
+    )
 
 
 def test_scene_shared_within_episode_noise_per_trial():
@@ -44,9 +48,18 @@ def test_seeds_fit_signed_64_bit():
 
 def test_seeds_identical_in_another_process():
     """Task hashing must not depend on the process (Python's hash() is salted)."""
-    code = ("from evalharness import seeding; "
-            "print(seeding.scene_seed(5, 'door-open-v3', 2), seeding.noise_seed(5, 'door-open-v3', 2, 1))")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         env={"PYTHONHASHSEED": "123"}, check=True).stdout.split()
-    assert [int(x) for x in out] == [seeding.scene_seed(5, "door-open-v3", 2),
-                                     seeding.noise_seed(5, "door-open-v3", 2, 1)]
+    code = (
+        "from evalharness import seeding; "
+        "print(seeding.scene_seed(5, 'door-open-v3', 2), seeding.noise_seed(5, 'door-open-v3', 2, 1))"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        env={"PYTHONHASHSEED": "123"},
+        check=True,
+    ).stdout.split()
+    assert [int(x) for x in out] == [
+        seeding.scene_seed(5, "door-open-v3", 2),
+        seeding.noise_seed(5, "door-open-v3", 2, 1),
+    ]

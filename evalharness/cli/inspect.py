@@ -19,15 +19,25 @@ def inspect_cmd(path: Path, as_json: bool) -> None:
 
     run = read_run(path)
     if as_json:
-        click.echo(json.dumps({"info": run.info, "complete": run.complete,
-                               "problem": run.problem, "trials": list(run.records)}, indent=2))
+        click.echo(
+            json.dumps(
+                {
+                    "info": run.info,
+                    "complete": run.complete,
+                    "problem": run.problem,
+                    "trials": list(run.records),
+                },
+                indent=2,
+            )
+        )
         return
     info = run.info
     pol, suite = info["policy"], info["suite"]
     planned = suite.get("n_trials")
+    state = "complete" if run.complete else "INCOMPLETE: " + (run.problem or "no footer")
     lines = [
         f"run file:   {path}",
-        f"state:      {'complete' if run.complete else 'INCOMPLETE: ' + (run.problem or 'no footer')}",
+        f"state:      {state}",
         f"trials:     {len(run.trials)} recorded of {planned} planned",
         f"policy:     {pol['spec']} {json.dumps(pol['args']) if pol['args'] else ''}".rstrip(),
         f"checkpoint: {pol['checkpoint'] or '-'}"
@@ -36,7 +46,7 @@ def inspect_cmd(path: Path, as_json: bool) -> None:
         f"overrides:  {json.dumps(suite['overrides']) if suite['overrides'] else '-'}",
         f"seed:       {info['seed']}",
         f"manifest:   {suite['manifest_digest']}",
-        f"versions:   " + ", ".join(f"{k} {v}" for k, v in info["versions"].items()),
+        "versions:   " + ", ".join(f"{k} {v}" for k, v in info["versions"].items()),
         f"command:    {info['command']}",
         f"started:    {info['started_at']} on {info['host']}",
     ]

@@ -18,15 +18,15 @@ def suites() -> None:
     for name, text in builtin_scenarios().items():
         sc = parse_scenario(text, f"{name}.toml")
         rows.append([name, sc.adapter, len(sc.tasks), sc.n_trials, sc.seed, sc.description])
-    click.echo(render(["suite", "adapter", "tasks", "trials", "seed", "description"], rows,
-                      align="llrrrl"))
+    click.echo(
+        render(["suite", "adapter", "tasks", "trials", "seed", "description"], rows, align="llrrrl")
+    )
     click.echo()
     rows = []
     for info in ADAPTERS.values():
         module = info.requires_module
         ok = importlib.util.find_spec(module) is not None
-        rows.append([info.name, "available" if ok else f"missing ({info.requires})",
-                     info.summary])
+        rows.append([info.name, "available" if ok else f"missing ({info.requires})", info.summary])
     click.echo(render(["adapter", "status", "benchmark"], rows, align="lll"))
 
 
@@ -36,6 +36,7 @@ def policies() -> None:
     from evalharness.policies.loader import list_plugins
     from evalharness.report.tables import render
 
-    rows = [[f"plugin:{p.name}", p.status, p.distribution, p.target, p.detail]
-            for p in list_plugins()]
+    rows = [
+        [f"plugin:{p.name}", p.status, p.distribution, p.target, p.detail] for p in list_plugins()
+    ]
     click.echo(render(["spec", "status", "package", "target", "detail"], rows, align="lllll"))

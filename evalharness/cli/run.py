@@ -18,30 +18,70 @@ def _split_tasks(value: str | None) -> list[str] | None:
 
 
 @click.command(epilog=EXIT_CODES)
-@click.option("--policy", "policy_spec", required=True, metavar="SPEC",
-              help="plugin:NAME, package.module:attr or path/file.py:attr.")
-@click.option("--policy-arg", "policy_args", multiple=True, metavar="KEY=VALUE",
-              help="Argument for the policy factory (typed: 1, 0.5, true, \"text\").")
-@click.option("--checkpoint", type=str, default=None, metavar="PATH",
-              help="Checkpoint file or directory handed to the policy factory.")
-@click.option("--suite", required=True, metavar="NAME|FILE",
-              help="A built-in suite name (see `evalharness suites`) or a scenario .toml file.")
+@click.option(
+    "--policy",
+    "policy_spec",
+    required=True,
+    metavar="SPEC",
+    help="plugin:NAME, package.module:attr or path/file.py:attr.",
+)
+@click.option(
+    "--policy-arg",
+    "policy_args",
+    multiple=True,
+    metavar="KEY=VALUE",
+    help='Argument for the policy factory (typed: 1, 0.5, true, "text").',
+)
+@click.option(
+    "--checkpoint",
+    type=str,
+    default=None,
+    metavar="PATH",
+    help="Checkpoint file or directory handed to the policy factory.",
+)
+@click.option(
+    "--suite",
+    required=True,
+    metavar="NAME|FILE",
+    help="A built-in suite name (see `evalharness suites`) or a scenario .toml file.",
+)
 @click.option("--tasks", default=None, metavar="A,B", help="Run only these tasks.")
 @click.option("--episodes", type=int, default=None, help="Override episodes (scenes) per task.")
 @click.option("--trials", type=int, default=None, help="Override trials per episode.")
 @click.option("--seed", type=int, default=None, help="Override the master seed.")
-@click.option("--workers", type=int, default=None,
-              help="Worker processes (default: number of cores).")
-@click.option("--trial-timeout", type=float, default=None, metavar="SECONDS",
-              help="Record a trial that runs longer as 'timeout'.")
-@click.option("--out", type=click.Path(dir_okay=False, path_type=Path), default=None,
-              help="Run file to write (default: runs/<suite>-<policy>-seed<seed>.mcap).")
+@click.option(
+    "--workers", type=int, default=None, help="Worker processes (default: number of cores)."
+)
+@click.option(
+    "--trial-timeout",
+    type=float,
+    default=None,
+    metavar="SECONDS",
+    help="Record a trial that runs longer as 'timeout'.",
+)
+@click.option(
+    "--out",
+    type=click.Path(dir_okay=False, path_type=Path),
+    default=None,
+    help="Run file to write (default: runs/<suite>-<policy>-seed<seed>.mcap).",
+)
 @click.option("--force", is_flag=True, help="Replace an existing output file.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
-def run(policy_spec: str, policy_args: tuple[str, ...], checkpoint: str | None, suite: str,
-        tasks: str | None, episodes: int | None, trials: int | None, seed: int | None,
-        workers: int | None, trial_timeout: float | None, out: Path | None, force: bool,
-        quiet: bool) -> None:
+def run(
+    policy_spec: str,
+    policy_args: tuple[str, ...],
+    checkpoint: str | None,
+    suite: str,
+    tasks: str | None,
+    episodes: int | None,
+    trials: int | None,
+    seed: int | None,
+    workers: int | None,
+    trial_timeout: float | None,
+    out: Path | None,
+    force: bool,
+    quiet: bool,
+) -> None:
     """Evaluate a policy on a suite: run every planned trial, record each to an MCAP run file,
     and print per-task success rates with Wilson 95% intervals.
 
@@ -61,9 +101,14 @@ def run(policy_spec: str, policy_args: tuple[str, ...], checkpoint: str | None, 
         raise EvalHarnessError(f"--trial-timeout must be > 0, got {trial_timeout}")
     scenario = load_scenario(suite).narrow(_split_tasks(tasks), episodes, trials, seed)
     cfg = RunConfig(
-        policy=policy_spec, policy_args=parse_policy_args(policy_args), checkpoint=checkpoint,
-        scenario=scenario, out=out or default_out(policy_spec, scenario), workers=workers,
-        trial_timeout=trial_timeout, force=force,
+        policy=policy_spec,
+        policy_args=parse_policy_args(policy_args),
+        checkpoint=checkpoint,
+        scenario=scenario,
+        out=out or default_out(policy_spec, scenario),
+        workers=workers,
+        trial_timeout=trial_timeout,
+        force=force,
         command=shlex.join(["evalharness", *sys.argv[1:]]),
     )
     prepared = prepare(cfg)
@@ -73,8 +118,11 @@ def run(policy_spec: str, policy_args: tuple[str, ...], checkpoint: str | None, 
     finally:
         progress.close()
     frame = _frame(records)
-    click.echo(f"{scenario.name}: {policy_spec}"
-               + (f" @ {checkpoint}" if checkpoint else "") + f", seed {scenario.seed}")
+    click.echo(
+        f"{scenario.name}: {policy_spec}"
+        + (f" @ {checkpoint}" if checkpoint else "")
+        + f", seed {scenario.seed}"
+    )
     click.echo(render_summary(summarize(frame, scenario.task_names)))
     click.echo(f"run file: {cfg.out} ({len(records)} trials)")
 
@@ -91,16 +139,21 @@ class _Progress:
     def __init__(self, total: int, disable: bool) -> None:
         from tqdm import tqdm
 
-        self.bar = tqdm(total=total, unit="trial", disable=disable, file=sys.stderr,
-                        dynamic_ncols=True, smoothing=0.1)
+        self.bar = tqdm(
+            total=total,
+            unit="trial",
+            disable=disable,
+            file=sys.stderr,
+            dynamic_ncols=True,
+            smoothing=0.1,
+        )
         self.done = 0
         self.successes = 0
 
     def update(self, record: object) -> None:
         self.done += 1
         self.successes += bool(getattr(record, "success", False))
-        self.bar.set_postfix_str(f"success {100 * self.successes / self.done:.1f}%",
-                                 refresh=False)
+        self.bar.set_postfix_str(f"success {100 * self.successes / self.done:.1f}%", refresh=False)
         self.bar.update(1)
 
     def close(self) -> None:

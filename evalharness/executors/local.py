@@ -49,8 +49,14 @@ def worker_main(conn: Connection, spec: WorkerSpec) -> None:
         suite = load_adapter(spec.adapter)
         policy = build_policy(spec.policy, spec.checkpoint, spec.policy_args)
     except BaseException as exc:
-        conn.send(("fatal", f"{type(exc).__name__}: {exc}" if not isinstance(
-            exc, EvalHarnessError) else str(exc)))
+        conn.send(
+            (
+                "fatal",
+                f"{type(exc).__name__}: {exc}"
+                if not isinstance(exc, EvalHarnessError)
+                else str(exc),
+            )
+        )
         return
     conn.send(("ready", os.getpid()))
     envs: dict[tuple[str, str], Any] = {}
@@ -64,8 +70,9 @@ def worker_main(conn: Connection, spec: WorkerSpec) -> None:
                 if key not in envs:
                     envs[key] = suite.make_env(trial.key.task, trial.options)
             except Exception as exc:
-                record = TrialRecord.failed(trial, ERROR, f"env construction failed: "
-                                            f"{type(exc).__name__}: {exc}")
+                record = TrialRecord.failed(
+                    trial, ERROR, f"env construction failed: {type(exc).__name__}: {exc}"
+                )
             else:
                 record = run_trial(trial, envs[key], policy, spec.adapter)
             conn.send(("result", record))
@@ -140,8 +147,13 @@ class LocalExecutor:
     """Run trials in `workers` processes; call `on_record` in the parent for each outcome, in
     completion order. `on_record` may raise to stop the run (workers are then terminated)."""
 
-    def __init__(self, spec: WorkerSpec, workers: int | None = None,
-                 trial_timeout: float | None = None, start_method: str = "spawn") -> None:
+    def __init__(
+        self,
+        spec: WorkerSpec,
+        workers: int | None = None,
+        trial_timeout: float | None = None,
+        start_method: str = "spawn",
+    ) -> None:
         self.spec = spec
         self.workers = workers or os.cpu_count() or 1
         if self.workers < 1:
@@ -162,8 +174,9 @@ class LocalExecutor:
         for worker in pool:
             worker.stop()
 
-    def _loop(self, queue: _Queue, pool: list[_Worker],
-              on_record: Callable[[TrialRecord], None]) -> None:
+    def _loop(
+        self, queue: _Queue, pool: list[_Worker], on_record: Callable[[TrialRecord], None]
+    ) -> None:
         while len(queue) or any(w.trial is not None for w in pool):
             busy = {w.trial.key.task for w in pool if w.trial is not None}
             for worker in pool:
@@ -192,8 +205,11 @@ class LocalExecutor:
                     pool[index] = self._replace(worker, on_record, "worker process died")
                 elif self._expired(worker):
                     pool[index] = self._replace(
-                        worker, on_record, f"trial exceeded --trial-timeout {self.trial_timeout}s",
-                        status=TIMEOUT)
+                        worker,
+                        on_record,
+                        f"trial exceeded --trial-timeout {self.trial_timeout}s",
+                        status=TIMEOUT,
+                    )
 
     def _next_deadline(self, pool: list[_Worker]) -> float | None:
         if self.trial_timeout is None:
@@ -204,11 +220,19 @@ class LocalExecutor:
         return max(0.0, min(starts) + self.trial_timeout - time.monotonic()) + 0.01
 
     def _expired(self, worker: _Worker) -> bool:
-        return (self.trial_timeout is not None and worker.trial is not None
-                and time.monotonic() - worker.started > self.trial_timeout)
+        return (
+            self.trial_timeout is not None
+            and worker.trial is not None
+            and time.monotonic() - worker.started > self.trial_timeout
+        )
 
-    def _replace(self, worker: _Worker, on_record: Callable[[TrialRecord], None], reason: str,
-                 status: str = ERROR) -> _Worker:
+    def _replace(
+        self,
+        worker: _Worker,
+        on_record: Callable[[TrialRecord], None],
+        reason: str,
+        status: str = ERROR,
+    ) -> _Worker:
         """Record the worker's in-flight trial as failed, and start a fresh worker."""
         trial, started = worker.trial, worker.started
         worker.kill()

@@ -12,8 +12,8 @@ from __future__ import annotations
 
 import hashlib
 import importlib
-import inspect
 import importlib.util
+import inspect
 import sys
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
@@ -31,10 +31,10 @@ PolicyFactory = Callable[..., Any]
 @dataclass(frozen=True)
 class PluginInfo:
     name: str
-    target: str          # "module:attr"
-    distribution: str    # the installed package that registers it
-    status: str          # "ok" | "broken" | "unavailable"
-    detail: str = ""     # the import error, or the install hint
+    target: str  # "module:attr"
+    distribution: str  # the installed package that registers it
+    status: str  # "ok" | "broken" | "unavailable"
+    detail: str = ""  # the import error, or the install hint
 
 
 def _entry_points() -> dict[str, Any]:
@@ -104,8 +104,7 @@ def resolve_policy(spec: str) -> PolicyFactory:
             factory = eps[name].load()
         except Exception as exc:
             raise EvalHarnessError(
-                f"policy plugin {name!r} ({eps[name].value}) is broken:"
-                f" {type(exc).__name__}: {exc}"
+                f"policy plugin {name!r} ({eps[name].value}) is broken: {type(exc).__name__}: {exc}"
             ) from None
         hint = getattr(factory, "unavailable_reason", None)
         reason = hint() if callable(hint) else None

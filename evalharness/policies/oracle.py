@@ -23,7 +23,7 @@ def _metaworld_expert(task: str) -> Any:
 
     if task not in ENV_POLICY_MAP:
         raise EvalHarnessError(f"oracle: Meta-World has no scripted expert for {task!r}")
-    return ENV_POLICY_MAP[task]()
+    return ENV_POLICY_MAP[task]()  # type: ignore[abstract]
 
 
 _EXPERTS = {"metaworld": _metaworld_expert}

@@ -14,10 +14,10 @@ from pathlib import Path
 from typing import Any
 
 import pandas as pd
-from mcap.writer import MCAP0_MAGIC
 from mcap.exceptions import InvalidMagic
 from mcap.records import Attachment, Channel, Footer, Header, Message, Metadata
 from mcap.stream_reader import StreamReader
+from mcap.writer import MCAP0_MAGIC
 
 from evalharness import SCHEMA_VERSION
 from evalharness.errors import EvalHarnessError
@@ -30,8 +30,21 @@ from evalharness.record.schema import (
     check_trial,
 )
 
-BASE_COLUMNS = ["key", "suite", "task", "episode", "trial", "repeat", "scene_seed", "noise_seed",
-                "status", "success", "steps", "duration_s", "error"]
+BASE_COLUMNS = [
+    "key",
+    "suite",
+    "task",
+    "episode",
+    "trial",
+    "repeat",
+    "scene_seed",
+    "noise_seed",
+    "status",
+    "success",
+    "steps",
+    "duration_s",
+    "error",
+]
 
 
 @dataclass(frozen=True)
@@ -101,8 +114,9 @@ def _read(fh: Any, path: Path, where: str) -> Run:
         for index, record in enumerate(reader.records):
             if index == 0:
                 if not isinstance(record, Header) or record.profile != PROFILE:
-                    raise EvalHarnessError(f"{where} is an MCAP file but not an evalharness run"
-                                           " file (wrong profile)")
+                    raise EvalHarnessError(
+                        f"{where} is an MCAP file but not an evalharness run file (wrong profile)"
+                    )
             elif index == 1 and not isinstance(record, Metadata):
                 raise EvalHarnessError(f"{where}: run metadata missing")
             if isinstance(record, Metadata) and record.name == RUN_METADATA:
@@ -137,9 +151,13 @@ def _read(fh: Any, path: Path, where: str) -> Run:
     if MANIFEST_ATTACHMENT in attachments:
         manifest = json.loads(attachments[MANIFEST_ATTACHMENT])
     return Run(
-        path=path, info=info, trials=trials_frame(records),
+        path=path,
+        info=info,
+        trials=trials_frame(records),
         scenario_text=attachments.get(SCENARIO_ATTACHMENT, b"").decode(errors="replace"),
-        manifest=manifest, complete=complete and problem is None, problem=problem,
+        manifest=manifest,
+        complete=complete and problem is None,
+        problem=problem,
         records=tuple(records),
     )
 
@@ -156,14 +174,21 @@ def trials_frame(records: list[dict[str, Any]]) -> pd.DataFrame:
     rows = []
     for data in records:
         row = {
-            "key": _key_string(data), **data["key"], "repeat": data.get("repeat", 0),
-            "scene_seed": data["scene_seed"], "noise_seed": data["noise_seed"],
-            "status": data["status"], "success": data["success"], "steps": data["steps"],
-            "duration_s": data["duration_s"], "error": data["error"],
+            "key": _key_string(data),
+            **data["key"],
+            "repeat": data.get("repeat", 0),
+            "scene_seed": data["scene_seed"],
+            "noise_seed": data["noise_seed"],
+            "status": data["status"],
+            "success": data["success"],
+            "steps": data["steps"],
+            "duration_s": data["duration_s"],
+            "error": data["error"],
         }
         row.update({f"stage.{k}": v for k, v in data["stages"].items()})
-        row.update({f"metric.{k}": (float("nan") if v is None else v)
-                    for k, v in data["metrics"].items()})
+        row.update(
+            {f"metric.{k}": (float("nan") if v is None else v) for k, v in data["metrics"].items()}
+        )
         rows.append(row)
     frame = pd.DataFrame(rows, columns=None if rows else BASE_COLUMNS)
     if rows:

@@ -30,14 +30,25 @@ TRIAL_SCHEMA = {
     "$schema": "https://json-schema.org/draft/2020-12/schema",
     "title": TRIAL_SCHEMA_NAME,
     "type": "object",
-    "required": ["key", "scene_seed", "noise_seed", "status", "success", "stages", "metrics",
-                 "steps", "duration_s", "error"],
+    "required": [
+        "key",
+        "scene_seed",
+        "noise_seed",
+        "status",
+        "success",
+        "stages",
+        "metrics",
+        "steps",
+        "duration_s",
+        "error",
+    ],
     "properties": {
         "key": {
             "type": "object",
             "required": ["suite", "task", "episode", "trial"],
             "properties": {
-                "suite": {"type": "string"}, "task": {"type": "string"},
+                "suite": {"type": "string"},
+                "task": {"type": "string"},
                 "episode": {"type": "integer", "minimum": 0},
                 "trial": {"type": "integer", "minimum": 0},
             },
@@ -54,6 +65,7 @@ TRIAL_SCHEMA = {
         "error": {"type": ["string", "null"]},
     },
 }
+_REQUIRED_FIELDS: tuple[str, ...] = tuple(TRIAL_SCHEMA["required"])
 TRIAL_SCHEMA_BYTES = json.dumps(TRIAL_SCHEMA, sort_keys=True).encode()
 
 
@@ -63,12 +75,15 @@ def check_trial(data: object) -> str | None:
     A hand-written check of the schema above (no jsonschema dependency)."""
     if not isinstance(data, dict):
         return "not an object"
-    for name in TRIAL_SCHEMA["required"]:  # type: ignore[attr-defined]
+    for name in _REQUIRED_FIELDS:
         if name not in data:
             return f"missing {name}"
     key = data["key"]
-    if not isinstance(key, dict) or not isinstance(key.get("suite"), str) or not isinstance(
-            key.get("task"), str):
+    if (
+        not isinstance(key, dict)
+        or not isinstance(key.get("suite"), str)
+        or not isinstance(key.get("task"), str)
+    ):
         return "bad key"
     for name in ("episode", "trial"):
         if not _is_int(key.get(name)) or key[name] < 0:
@@ -81,14 +96,17 @@ def check_trial(data: object) -> str | None:
     if data["status"] != "ok" and data["success"]:
         return "a failed trial cannot be a success"
     if not isinstance(data["stages"], dict) or not all(
-            isinstance(v, bool) for v in data["stages"].values()):
+        isinstance(v, bool) for v in data["stages"].values()
+    ):
         return "bad stages"
     if not isinstance(data["metrics"], dict) or not all(
-            v is None or (isinstance(v, int | float) and not isinstance(v, bool))
-            for v in data["metrics"].values()):
+        v is None or (isinstance(v, int | float) and not isinstance(v, bool))
+        for v in data["metrics"].values()
+    ):
         return "bad metrics"
-    if not isinstance(data["duration_s"], int | float) or data["error"] is not None and not (
-            isinstance(data["error"], str)):
+    if not isinstance(data["duration_s"], int | float) or (
+        data["error"] is not None and not (isinstance(data["error"], str))
+    ):
         return "bad duration/error"
     if "repeat" in data and (not _is_int(data["repeat"]) or data["repeat"] < 0):
         return "bad repeat"

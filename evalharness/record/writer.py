@@ -34,8 +34,9 @@ class RunWriter:
     moment keeps every trial written before (the reader recovers them in file order).
     """
 
-    def __init__(self, path: str | Path, info: dict[str, Any], scenario_text: str,
-                 manifest: dict[str, Any]) -> None:
+    def __init__(
+        self, path: str | Path, info: dict[str, Any], scenario_text: str, manifest: dict[str, Any]
+    ) -> None:
         self.path = Path(path)
         self._fh: IO[bytes] = open(self.path, "wb")  # noqa: SIM115 (closed in close())
         self._writer = Writer(self._fh, chunk_size=0, compression=CompressionType.NONE)
@@ -43,13 +44,18 @@ class RunWriter:
         self._writer.add_metadata(RUN_METADATA, encode_info(info))
         for name, media, data in (
             (SCENARIO_ATTACHMENT, "application/toml", scenario_text.encode()),
-            (MANIFEST_ATTACHMENT, "application/json",
-             json.dumps(manifest, sort_keys=True).encode()),
+            (
+                MANIFEST_ATTACHMENT,
+                "application/json",
+                json.dumps(manifest, sort_keys=True).encode(),
+            ),
         ):
-            self._writer.add_attachment(create_time=0, log_time=0, name=name, media_type=media,
-                                        data=data)
-        schema_id = self._writer.register_schema(TRIAL_SCHEMA_NAME, "jsonschema",
-                                                 TRIAL_SCHEMA_BYTES)
+            self._writer.add_attachment(
+                create_time=0, log_time=0, name=name, media_type=media, data=data
+            )
+        schema_id = self._writer.register_schema(
+            TRIAL_SCHEMA_NAME, "jsonschema", TRIAL_SCHEMA_BYTES
+        )
         self._channel = self._writer.register_channel(TRIAL_TOPIC, "json", schema_id)
         self._count = 0
         self._closed = False
@@ -57,8 +63,9 @@ class RunWriter:
 
     def write(self, record: TrialRecord, log_time: int) -> None:
         data = json.dumps(record.to_json(), sort_keys=True).encode()
-        self._writer.add_message(self._channel, log_time=log_time, data=data,
-                                 publish_time=log_time, sequence=self._count)
+        self._writer.add_message(
+            self._channel, log_time=log_time, data=data, publish_time=log_time, sequence=self._count
+        )
         self._count += 1
         self._fh.flush()
 

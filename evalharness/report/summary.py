@@ -35,13 +35,32 @@ def summarize(trials: pd.DataFrame, task_order: Sequence[str] = ()) -> list[Task
         n, k = len(frame), int(frame["success"].sum()) if len(frame) else 0
         ci = wilson(k, n)
         status = frame["status"] if len(frame) else pd.Series(dtype=str)
-        rows.append(TaskSummary(name, n, k, int((status == "error").sum()),
-                                int((status == "timeout").sum()), ci.estimate, ci.low, ci.high))
+        rows.append(
+            TaskSummary(
+                name,
+                n,
+                k,
+                int((status == "error").sum()),
+                int((status == "timeout").sum()),
+                ci.estimate,
+                ci.low,
+                ci.high,
+            )
+        )
     return rows
 
 
 def render_summary(rows: Sequence[TaskSummary]) -> str:
     headers = ["task", "success", "rate %", "95% CI (Wilson)", "errors", "timeouts"]
-    body = [[r.task, f"{r.successes}/{r.trials}", pct(r.rate),
-             f"[{pct(r.low)}, {pct(r.high)}]", r.errors, r.timeouts] for r in rows]
+    body = [
+        [
+            r.task,
+            f"{r.successes}/{r.trials}",
+            pct(r.rate),
+            f"[{pct(r.low)}, {pct(r.high)}]",
+            r.errors,
+            r.timeouts,
+        ]
+        for r in rows
+    ]
     return render(headers, body)

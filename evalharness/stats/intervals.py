@@ -53,6 +53,5 @@ def clopper_pearson(successes: int, n: int, confidence: float = 0.95) -> Interva
         return Interval(math.nan, 0.0, 1.0, confidence, "clopper-pearson")
     alpha = 1 - confidence
     low = 0.0 if successes == 0 else float(stats.beta.ppf(alpha / 2, successes, n - successes + 1))
-    high = 1.0 if successes == n else float(
-        stats.beta.isf(alpha / 2, successes + 1, n - successes))
+    high = 1.0 if successes == n else float(stats.beta.isf(alpha / 2, successes + 1, n - successes))
     return Interval(successes / n, low, high, confidence, "clopper-pearson")

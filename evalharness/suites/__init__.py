@@ -43,7 +43,7 @@ class TaskEnv(Protocol):
     instruction: str
     action_low: np.ndarray
     action_high: np.ndarray
-    stage_names: tuple[str, ...]   # stage flags this task reports, in protocol order
+    stage_names: tuple[str, ...]  # stage flags this task reports, in protocol order
 
     def reset(self, trial: Trial) -> Any:
         """Reset fully to the trial's scene; return the first observation."""
@@ -72,16 +72,19 @@ class Suite(Protocol):
 class AdapterInfo:
     name: str
     target: str
-    requires: str      # what to install
+    requires: str  # what to install
     summary: str
     requires_module: str  # the module whose presence makes the adapter available
 
 
 ADAPTERS: dict[str, AdapterInfo] = {
     "metaworld": AdapterInfo(
-        "metaworld", "evalharness.suites.metaworld:MetaWorldSuite",
-        "pip install 'evalharness[metaworld]'", "Meta-World v3 (Sawyer, MuJoCo)",
-        "metaworld"),
+        "metaworld",
+        "evalharness.suites.metaworld:MetaWorldSuite",
+        "pip install 'evalharness[metaworld]'",
+        "Meta-World v3 (Sawyer, MuJoCo)",
+        "metaworld",
+    ),
 }
 
 

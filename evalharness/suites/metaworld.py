@@ -23,10 +23,21 @@ from evalharness.suites import StepResult, package_version
 # flags (read off metaworld 3.1.1's envs/sawyer_*_v3.py): those stages are not reported.
 _NO_APPROACH = {"reach-v3", "reach-wall-v3", "door-close-v3"}
 _NO_GRASP = {
-    "dial-turn-v3", "door-close-v3", "drawer-close-v3", "faucet-close-v3", "faucet-open-v3",
-    "handle-press-side-v3", "handle-press-v3", "plate-slide-back-side-v3",
-    "plate-slide-back-v3", "plate-slide-side-v3", "plate-slide-v3", "reach-v3",
-    "reach-wall-v3", "window-close-v3", "window-open-v3",
+    "dial-turn-v3",
+    "door-close-v3",
+    "drawer-close-v3",
+    "faucet-close-v3",
+    "faucet-open-v3",
+    "handle-press-side-v3",
+    "handle-press-v3",
+    "plate-slide-back-side-v3",
+    "plate-slide-back-v3",
+    "plate-slide-side-v3",
+    "plate-slide-v3",
+    "reach-v3",
+    "reach-wall-v3",
+    "window-close-v3",
+    "window-open-v3",
 }
 _OPTIONS = {"goal_observable"}
 
@@ -53,8 +64,9 @@ class MetaWorldTaskEnv:
             pass
         self._env._set_task_called = True
         self.instruction = _default_instruction(task)
-        self.action_low = np.asarray(self._env.action_space.low, dtype=np.float64)
-        self.action_high = np.asarray(self._env.action_space.high, dtype=np.float64)
+        space: Any = self._env.action_space
+        self.action_low = np.asarray(space.low, dtype=np.float64)
+        self.action_high = np.asarray(space.high, dtype=np.float64)
         stages = []
         if task not in _NO_APPROACH:
             stages.append("near_object")
@@ -107,5 +119,8 @@ class MetaWorldSuite:
         return MetaWorldTaskEnv(task, options)
 
     def versions(self) -> dict[str, str]:
-        return {"metaworld": package_version("metaworld"), "mujoco": package_version("mujoco"),
-                "gymnasium": package_version("gymnasium")}
+        return {
+            "metaworld": package_version("metaworld"),
+            "mujoco": package_version("mujoco"),
+            "gymnasium": package_version("gymnasium"),
+        }
