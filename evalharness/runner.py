@@ -19,7 +19,7 @@ from evalharness.executors.local import LocalExecutor, WorkerSpec
 from evalharness.record.writer import RunWriter
 from evalharness.rollout import TrialRecord
 from evalharness.scenarios import Scenario, Trial
-from evalharness.suites import Suite, check_tasks, load_adapter, package_version
+from evalharness.suites import Suite, adapter_modules, check_tasks, load_adapter, package_version
 
 
 @dataclass(frozen=True)
@@ -117,6 +117,7 @@ class PreparedRun:
     cfg: RunConfig
     trials: list[Trial]
     info: dict[str, Any]
+    executor: LocalExecutor
 
 
 def prepare(cfg: RunConfig) -> PreparedRun:
@@ -124,13 +125,23 @@ def prepare(cfg: RunConfig) -> PreparedRun:
     from evalharness.policies.loader import build_policy
 
     check_output(cfg.out, cfg.force)
-    suite = load_adapter(cfg.scenario.adapter)
-    check_tasks(suite, cfg.scenario.task_names, cfg.scenario.name)
-    policy = build_policy(cfg.policy, cfg.checkpoint, cfg.policy_args)  # fail fast on bad args
-    policy.close()
-    info = run_info(cfg, suite)
+    trials = cfg.scenario.trials(cfg.repeat)
+    spec = WorkerSpec(cfg.scenario.adapter, cfg.policy, cfg.checkpoint, dict(cfg.policy_args))
+    executor = LocalExecutor(
+        spec, cfg.workers, cfg.trial_timeout, preload=adapter_modules(cfg.scenario.adapter)
+    )
+    executor.start(len(trials))  # workers start up while the inputs are validated here
+    try:
+        suite = load_adapter(cfg.scenario.adapter)
+        check_tasks(suite, cfg.scenario.task_names, cfg.scenario.name)
+        policy = build_policy(cfg.policy, cfg.checkpoint, cfg.policy_args)  # fail fast
+        policy.close()
+        info = run_info(cfg, suite)
+    except BaseException:
+        executor.shutdown()
+        raise
     info["command"] = cfg.command or " ".join(sys.argv)
-    return PreparedRun(cfg, cfg.scenario.trials(cfg.repeat), info)
+    return PreparedRun(cfg, trials, info, executor)
 
 
 def execute(
@@ -139,7 +150,6 @@ def execute(
     """Run every planned trial, writing each to the run file as it finishes."""
     prepared = run if isinstance(run, PreparedRun) else prepare(run)
     cfg, trials, info = prepared.cfg, prepared.trials, prepared.info
-    spec = WorkerSpec(cfg.scenario.adapter, cfg.policy, cfg.checkpoint, dict(cfg.policy_args))
     log_times = {t.key: t.log_time for t in trials}
     records: list[TrialRecord] = []
     with RunWriter(cfg.out, info, cfg.scenario.source_text, cfg.scenario.manifest()) as writer:
@@ -150,5 +160,5 @@ def execute(
             if on_record is not None:
                 on_record(rec)
 
-        LocalExecutor(spec, cfg.workers, cfg.trial_timeout).run(trials, record)
+        prepared.executor.run(trials, record)
     return records

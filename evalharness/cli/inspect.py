@@ -15,7 +15,7 @@ def inspect_cmd(path: Path, as_json: bool) -> None:
     """Show a run file: how it was made (policy, checkpoint, suite, seeds, versions), whether it
     is complete, and its per-task results."""
     from evalharness.record.reader import read_run
-    from evalharness.report.summary import render_summary, summarize
+    from evalharness.report.summary import frame_outcomes, render_summary, summarize
 
     run = read_run(path)
     if as_json:
@@ -53,4 +53,4 @@ def inspect_cmd(path: Path, as_json: bool) -> None:
     click.echo("\n".join(lines))
     if len(run.trials):
         click.echo()
-        click.echo(render_summary(summarize(run.trials, suite.get("tasks", []))))
+        click.echo(render_summary(summarize(frame_outcomes(run.trials), suite.get("tasks", []))))

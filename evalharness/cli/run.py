@@ -117,20 +117,17 @@ def run(
         records = execute(prepared, on_record=progress.update)
     finally:
         progress.close()
-    frame = _frame(records)
     click.echo(
         f"{scenario.name}: {policy_spec}"
         + (f" @ {checkpoint}" if checkpoint else "")
         + f", seed {scenario.seed}"
     )
-    click.echo(render_summary(summarize(frame, scenario.task_names)))
+    click.echo(
+        render_summary(
+            summarize(((r.key.task, r.status, r.success) for r in records), scenario.task_names)
+        )
+    )
     click.echo(f"run file: {cfg.out} ({len(records)} trials)")
-
-
-def _frame(records: list) -> object:
-    from evalharness.record.reader import trials_frame
-
-    return trials_frame([r.to_json() for r in records])
 
 
 class _Progress:

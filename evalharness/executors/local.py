@@ -143,6 +143,10 @@ class _Queue:
         return self.by_task[(free or nonempty)[0]].popleft()
 
 
+def _default_start_method() -> str:
+    return "forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn"
+
+
 class LocalExecutor:
     """Run trials in `workers` processes; call `on_record` in the parent for each outcome, in
     completion order. `on_record` may raise to stop the run (workers are then terminated)."""
@@ -152,19 +156,39 @@ class LocalExecutor:
         spec: WorkerSpec,
         workers: int | None = None,
         trial_timeout: float | None = None,
-        start_method: str = "spawn",
+        start_method: str | None = None,
+        preload: Sequence[str] = (),
     ) -> None:
         self.spec = spec
         self.workers = workers or os.cpu_count() or 1
         if self.workers < 1:
             raise EvalHarnessError(f"--workers must be >= 1, got {self.workers}")
         self.trial_timeout = trial_timeout
-        self._ctx = mp.get_context(start_method)
+        self._ctx = mp.get_context(start_method or _default_start_method())
+        if self._ctx.get_start_method() == "forkserver":
+            # Workers fork from a clean server process that imported the simulator once: no
+            # per-worker import cost, no threads inherited from the parent (torch, tqdm).
+            self._ctx.set_forkserver_preload(["evalharness.executors.local", *preload])
         self.deaths = 0
+        self._pool: list[_Worker] = []
+
+    def start(self, n_trials: int) -> None:
+        """Start the worker processes now (they import and build while the caller goes on
+        validating its inputs); `run` then uses them. Call `shutdown` if `run` never comes."""
+        if not self._pool:
+            self._pool = [
+                _Worker(self._ctx, self.spec) for _ in range(max(1, min(self.workers, n_trials)))
+            ]
+
+    def shutdown(self) -> None:
+        for worker in self._pool:
+            worker.kill()
+        self._pool = []
 
     def run(self, trials: Sequence[Trial], on_record: Callable[[TrialRecord], None]) -> None:
         queue = _Queue(trials)
-        pool = [_Worker(self._ctx, self.spec) for _ in range(min(self.workers, len(trials)))]
+        self.start(len(trials))
+        pool, self._pool = self._pool, []
         try:
             self._loop(queue, pool, on_record)
         except BaseException:

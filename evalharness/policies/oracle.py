@@ -29,6 +29,14 @@ def _metaworld_expert(task: str) -> Any:
 _EXPERTS = {"metaworld": _metaworld_expert}
 
 
+def _quiet_metaworld() -> None:
+    # Meta-World's experts warn on every step that their gains are high; one targeted filter
+    # (not a catch_warnings per step, which resets the warnings cache and costs ~3% speed).
+    warnings.filterwarnings(
+        "ignore", message=r"Constant\(s\) may be too high", category=UserWarning, module="metaworld"
+    )
+
+
 class OraclePolicy:
     """Scripted expert + Gaussian action noise from ``ctx.noise``."""
 
@@ -36,6 +44,7 @@ class OraclePolicy:
         if not isinstance(noise_std, int | float) or noise_std < 0:
             raise EvalHarnessError(f"oracle: noise_std must be a number >= 0, got {noise_std!r}")
         self.noise_std = float(noise_std)
+        _quiet_metaworld()
         self._experts: dict[tuple[str, str], Any] = {}
         self._expert: Any = None
         self._ctx: TrialContext | None = None
@@ -54,9 +63,7 @@ class OraclePolicy:
 
     def act(self, obs: Any) -> np.ndarray:
         assert self._ctx is not None, "reset() must be called before act()"
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", UserWarning)  # Meta-World's "constants too high"
-            action = np.asarray(self._expert.get_action(obs), dtype=np.float64)
+        action = np.asarray(self._expert.get_action(obs), dtype=np.float64)
         if self.noise_std > 0:
             action = action + self._ctx.noise.normal(0.0, self.noise_std, size=action.shape)
         return np.clip(action, self._ctx.action_low, self._ctx.action_high)

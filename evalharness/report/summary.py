@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
-
-import pandas as pd
+from typing import TYPE_CHECKING
 
 from evalharness.report.tables import pct, render
 from evalharness.stats.intervals import wilson
+
+if TYPE_CHECKING:
+    import pandas as pd
 
 
 @dataclass(frozen=True)
@@ -23,31 +25,41 @@ class TaskSummary:
     high: float
 
 
-def summarize(trials: pd.DataFrame, task_order: Sequence[str] = ()) -> list[TaskSummary]:
-    """One row per task (in `task_order`, then any others) and a final pooled 'Average' row.
-    Errors and timeouts count as failures and are reported."""
-    tasks = list(dict.fromkeys([*task_order, *sorted(set(trials["task"]))])) if len(trials) else []
+def summarize(
+    outcomes: Iterable[tuple[str, str, bool]], task_order: Sequence[str] = ()
+) -> list[TaskSummary]:
+    """Per-task rows (in `task_order`, then any others) and a final pooled 'Average' row, from
+    (task, status, success) triples. Errors and timeouts count as failures and are reported."""
+    by_task: dict[str, list[tuple[str, bool]]] = {}
+    for task, status, success in outcomes:
+        by_task.setdefault(task, []).append((status, bool(success)))
+    order = [t for t in dict.fromkeys([*task_order, *sorted(by_task)]) if t in by_task]
+    everything = [o for t in order for o in by_task[t]]
     rows = []
-    groups = [(t, trials[trials["task"] == t]) for t in tasks]
-    for name, frame in [*groups, ("Average", trials)]:
-        if len(frame) == 0 and name != "Average":
-            continue
-        n, k = len(frame), int(frame["success"].sum()) if len(frame) else 0
-        ci = wilson(k, n)
-        status = frame["status"] if len(frame) else pd.Series(dtype=str)
+    for name, group in [*((t, by_task[t]) for t in order), ("Average", everything)]:
+        k = sum(success for _, success in group)
+        ci = wilson(k, len(group))
+        statuses = [status for status, _ in group]
         rows.append(
             TaskSummary(
                 name,
-                n,
+                len(group),
                 k,
-                int((status == "error").sum()),
-                int((status == "timeout").sum()),
+                statuses.count("error"),
+                statuses.count("timeout"),
                 ci.estimate,
                 ci.low,
                 ci.high,
             )
         )
     return rows
+
+
+def frame_outcomes(trials: pd.DataFrame) -> list[tuple[str, str, bool]]:
+    """(task, status, success) triples of a run's trial table."""
+    if len(trials) == 0:
+        return []
+    return list(zip(trials["task"], trials["status"], trials["success"], strict=True))
 
 
 def render_summary(rows: Sequence[TaskSummary]) -> str:

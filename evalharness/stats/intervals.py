@@ -4,8 +4,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-
-from scipy import stats
+from statistics import NormalDist
 
 
 @dataclass(frozen=True, slots=True)
@@ -22,7 +21,7 @@ class Interval:
 def _z(confidence: float) -> float:
     if not 0 < confidence < 1:
         raise ValueError(f"confidence must be in (0, 1), got {confidence}")
-    return float(stats.norm.isf((1 - confidence) / 2))
+    return NormalDist().inv_cdf(1 - (1 - confidence) / 2)
 
 
 def _check_counts(successes: int, n: int) -> None:
@@ -51,6 +50,8 @@ def clopper_pearson(successes: int, n: int, confidence: float = 0.95) -> Interva
     _check_counts(successes, n)
     if n == 0:
         return Interval(math.nan, 0.0, 1.0, confidence, "clopper-pearson")
+    from scipy import stats  # imported here: the run command's table needs only wilson()
+
     alpha = 1 - confidence
     low = 0.0 if successes == 0 else float(stats.beta.ppf(alpha / 2, successes, n - successes + 1))
     high = 1.0 if successes == n else float(stats.beta.isf(alpha / 2, successes + 1, n - successes))

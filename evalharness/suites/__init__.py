@@ -107,6 +107,12 @@ def load_adapter(name: str) -> Suite:
     return suite
 
 
+def adapter_modules(name: str) -> list[str]:
+    """Modules worth importing once before workers fork (the adapter and its simulator)."""
+    info = ADAPTERS.get(name)
+    return [] if info is None else [info.target.partition(":")[0], info.requires_module]
+
+
 def check_tasks(suite: Suite, tasks: list[str], suite_name: str) -> None:
     """Refuse tasks the adapter does not know, with a did-you-mean hint."""
     known = suite.available_tasks()
