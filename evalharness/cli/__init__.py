@@ -24,6 +24,8 @@ Exit codes:
 
 _COMMANDS = {
     "run": ("evalharness.cli.run:run", "Evaluate a policy on a suite and record a run file."),
+    "compare": ("evalharness.cli.compare:compare", "Compare runs trial by trial (McNemar)."),
+    "gate": ("evalharness.cli.gate:gate", "Fail a build on a significant regression."),
     "inspect": ("evalharness.cli.inspect:inspect_cmd", "Show what a run file holds."),
     "suites": ("evalharness.cli.listing:suites", "List built-in suites and adapters."),
     "policies": ("evalharness.cli.listing:policies", "List installed policy plugins."),

@@ -62,7 +62,8 @@ class RunWriter:
         self._fh.flush()
 
     def write(self, record: TrialRecord, log_time: int) -> None:
-        data = json.dumps(record.to_json(), sort_keys=True).encode()
+        # not sort_keys: stage flags keep the order of the protocol (approach, grasp, ...)
+        data = json.dumps(record.to_json()).encode()
         self._writer.add_message(
             self._channel, log_time=log_time, data=data, publish_time=log_time, sequence=self._count
         )

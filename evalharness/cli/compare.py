@@ -1,0 +1,61 @@
+"""`evalharness compare`."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from evalharness.cli import EXIT_CODES
+from evalharness.cli.options import pairing_options
+
+
+@click.command(epilog=EXIT_CODES)
+@click.argument("baseline", type=click.Path(path_type=Path))
+@click.argument("others", nargs=-1, required=True, type=click.Path(path_type=Path))
+@pairing_options
+@click.option(
+    "--format",
+    "fmt",
+    type=click.Choice(["table", "md", "latex", "csv", "json"]),
+    default="table",
+    show_default=True,
+)
+@click.option(
+    "-o",
+    "--output",
+    type=click.Path(dir_okay=False, path_type=Path),
+    default=None,
+    help="Write the report to this file instead of stdout.",
+)
+def compare(
+    baseline: Path,
+    others: tuple[Path, ...],
+    alpha: float,
+    method: str,
+    threshold: int,
+    errors: str,
+    allow_partial: bool,
+    fmt: str,
+    output: Path | None,
+) -> None:
+    """Compare runs trial by trial against BASELINE: per task and pooled ("Average") McNemar
+    tests with their method, success rates with Wilson intervals, the paired difference with
+    Tango's interval, Holm-adjusted p values across tasks, and clustered (per-episode) tests.
+
+    Runs must come from the same suite, seed and trial set (see --allow-partial).
+    """
+    from evalharness.compare import compare_runs
+    from evalharness.record.reader import read_run
+    from evalharness.report.compare import render_report
+
+    base = read_run(baseline)
+    report = compare_runs(
+        base, [read_run(p) for p in others], allow_partial, errors, method, threshold, alpha
+    )
+    text = render_report(report, fmt)
+    if output is None:
+        click.echo(text, nl=not text.endswith("\n"))
+    else:
+        output.write_text(text)
+        click.echo(f"wrote {output}", err=True)

@@ -1,0 +1,370 @@
+"""Pairing two runs by trial key and testing the paired tables, per task and pooled.
+
+Two runs are comparable trial for trial only if they come from the same suite, master seed and
+manifest (the exact trial set): then trial k saw the same scene in both. `allow_partial` pairs
+the keys the runs share (e.g. one run was interrupted), provided the shared tasks are defined
+identically; a different seed or suite is never pairable.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from evalharness.errors import EvalHarnessError
+from evalharness.record.reader import Run
+from evalharness.stats.clustered import ClusteredResult, durkalski, obuchowski, sign_flip
+from evalharness.stats.intervals import Interval, tango, wilson
+from evalharness.stats.mcnemar import DEFAULT_THRESHOLD, McNemarResult, mcnemar
+from evalharness.stats.multiplicity import holm
+
+POOLED = "Average"
+
+
+@dataclass(frozen=True)
+class Pairing:
+    """Paired outcomes of two runs.
+
+    frame: one row per paired trial: key, task, episode, trial, ok_base, ok_other (status ok),
+        success_base, success_other (bool; errors/timeouts are failures), stage columns
+        ``stage.<name>_base`` / ``_other``.
+    dropped_base / dropped_other: keys only in that run (dropped by --allow-partial).
+    errors_base / errors_other: trials with status error or timeout on each side.
+    excluded: pairs removed by errors='exclude'.
+    """
+
+    frame: pd.DataFrame
+    task_order: tuple[str, ...]
+    dropped_base: int = 0
+    dropped_other: int = 0
+    errors_base: int = 0
+    errors_other: int = 0
+    excluded: int = 0
+
+
+def _differences(base: Run, other: Run) -> list[str]:
+    diffs = []
+    sb, so = base.info["suite"], other.info["suite"]
+    if sb["name"] != so["name"]:
+        diffs.append(f"suite {sb['name']!r} vs {so['name']!r}")
+    if base.info["seed"] != other.info["seed"]:
+        diffs.append(f"seed {base.info['seed']} vs {other.info['seed']}")
+    if base.info.get("repeat", 0) != other.info.get("repeat", 0):
+        diffs.append(f"noise repeat {base.info.get('repeat', 0)} vs {other.info.get('repeat', 0)}")
+    return diffs
+
+
+def _manifest_differences(base: Run, other: Run) -> list[str]:
+    sb, so = base.info["suite"], other.info["suite"]
+    if sb["manifest_digest"] == so["manifest_digest"]:
+        return []
+    out = [f"manifest {sb['manifest_digest'][:19]}... vs {so['manifest_digest'][:19]}..."]
+    if sb.get("overrides") != so.get("overrides"):
+        out.append(
+            f"overrides {json.dumps(sb.get('overrides'))} vs {json.dumps(so.get('overrides'))}"
+        )
+    return out
+
+
+def _task_specs(run: Run) -> dict[str, dict[str, Any]]:
+    return {
+        t["name"]: {"horizon": t["horizon"], "options": t["options"]}
+        for t in run.manifest.get("tasks", [])
+    }
+
+
+def pair_runs(base: Run, other: Run, allow_partial: bool = False, errors: str = "fail") -> Pairing:
+    """Pair two runs by trial key. Raises EvalHarnessError (exit 2) saying what differs."""
+    if errors not in ("fail", "exclude"):
+        raise EvalHarnessError(f"--errors must be 'fail' or 'exclude', got {errors!r}")
+    label = f"{base.path} and {other.path}"
+    hard = _differences(base, other)
+    if hard:
+        raise EvalHarnessError(f"cannot pair {label}: {'; '.join(hard)}")
+    soft = _manifest_differences(base, other)
+    if soft and not allow_partial:
+        raise EvalHarnessError(
+            f"cannot pair {label}: different trial sets ({'; '.join(soft)});"
+            " pass --allow-partial to compare the trials they share"
+        )
+    spec_b, spec_o = _task_specs(base), _task_specs(other)
+    for task in set(spec_b) & set(spec_o):
+        if spec_b[task] != spec_o[task]:
+            raise EvalHarnessError(
+                f"cannot pair {label}: task {task!r} is defined differently"
+                f" ({spec_b[task]} vs {spec_o[task]})"
+            )
+    fb, fo = base.trials, other.trials
+    if len(fb) == 0 or len(fo) == 0:
+        raise EvalHarnessError(f"cannot pair {label}: a run has no trials")
+    keys_b, keys_o = set(fb["key"]), set(fo["key"])
+    only_b, only_o = keys_b - keys_o, keys_o - keys_b
+    if (only_b or only_o) and not allow_partial:
+        raise EvalHarnessError(
+            f"cannot pair {label}: {len(only_b)} trials only in the first, {len(only_o)} only in"
+            " the second (an incomplete run?); pass --allow-partial to compare the shared ones"
+        )
+    cols = ["key", "task", "episode", "trial", "status", "success"]
+    stage_cols = sorted({c for c in [*fb.columns, *fo.columns] if c.startswith("stage.")})
+    merged = pd.merge(
+        fb.reindex(columns=cols + stage_cols),
+        fo.reindex(columns=cols + stage_cols),
+        on=["key", "task", "episode", "trial"],
+        suffixes=("_base", "_other"),
+    )
+    if len(merged) == 0:
+        raise EvalHarnessError(f"cannot pair {label}: no trial keys in common")
+    merged["ok_base"] = merged["status_base"] == "ok"
+    merged["ok_other"] = merged["status_other"] == "ok"
+    errors_b = int((~merged["ok_base"]).sum())
+    errors_o = int((~merged["ok_other"]).sum())
+    excluded = 0
+    if errors == "exclude":
+        keep = merged["ok_base"] & merged["ok_other"]
+        excluded = int((~keep).sum())
+        merged = merged[keep]
+    for side in ("base", "other"):
+        merged[f"success_{side}"] = merged[f"success_{side}"].astype(bool) & merged[f"ok_{side}"]
+    order = [t for t in base.info["suite"].get("tasks", []) if t in set(merged["task"])]
+    order += sorted(set(merged["task"]) - set(order))
+    merged = merged.sort_values(["episode", "trial"]).reset_index(drop=True)
+    return Pairing(merged, tuple(order), len(only_b), len(only_o), errors_b, errors_o, excluded)
+
+
+@dataclass(frozen=True)
+class TableResult:
+    """The paired comparison of one task (or the pooled "Average").
+
+    a, b, c, d: both succeed / only baseline / only other / both fail.
+    diff: success_other - success_baseline, with Tango's score interval.
+    mcnemar: the test (its `method` names what was used). p_holm: Holm-adjusted across the
+    tasks of this comparison (for the pooled row: equal to its raw p). clustered: tests on
+    per-episode discordance D_k (Obuchowski is `p_clustered`).
+    """
+
+    task: str
+    a: int
+    b: int
+    c: int
+    d: int
+    rate_base: Interval
+    rate_other: Interval
+    diff: Interval
+    mcnemar: McNemarResult
+    p_holm: float
+    clustered: tuple[ClusteredResult, ...] = ()
+
+    @property
+    def n(self) -> int:
+        return self.a + self.b + self.c + self.d
+
+    @property
+    def p_clustered(self) -> float:
+        return self.clustered[0].p_value if self.clustered else float("nan")
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "task": self.task,
+            "n": self.n,
+            "a": self.a,
+            "b": self.b,
+            "c": self.c,
+            "d": self.d,
+            "success_baseline": self.rate_base.estimate,
+            "success_other": self.rate_other.estimate,
+            "ci_baseline": [self.rate_base.low, self.rate_base.high],
+            "ci_other": [self.rate_other.low, self.rate_other.high],
+            "diff": self.diff.estimate,
+            "diff_ci": [self.diff.low, self.diff.high],
+            "diff_ci_method": self.diff.method,
+            "statistic": self.mcnemar.statistic,
+            "p_value": self.mcnemar.p_value,
+            "method": self.mcnemar.method,
+            "p_holm": self.p_holm,
+            "p_clustered": _nan_to_none(self.p_clustered),
+            "clustered": {
+                r.method: {"statistic": r.statistic, "p_value": r.p_value, "clusters": r.n_clusters}
+                for r in self.clustered
+            },
+        }
+
+
+def _nan_to_none(x: float) -> float | None:
+    return None if x != x else x
+
+
+@dataclass(frozen=True)
+class StageRow:
+    """Conditional stage rates of one run: each stage given the previous one (protocol §5)."""
+
+    run: str
+    n: int
+    stages: tuple[tuple[str, float], ...]  # (stage, P(stage | previous stage))
+    overall: float
+
+
+@dataclass(frozen=True)
+class Comparison:
+    """One non-baseline run against the baseline."""
+
+    run: str
+    tasks: tuple[TableResult, ...]
+    pooled: TableResult
+    pairing: Pairing = field(repr=False)
+
+
+def _table(
+    task: str,
+    sb: np.ndarray,
+    so: np.ndarray,
+    episodes: np.ndarray,
+    method: str,
+    threshold: int,
+    confidence: float,
+    seed: int,
+) -> TableResult:
+    a = int(np.sum(sb & so))
+    b = int(np.sum(sb & ~so))
+    c = int(np.sum(~sb & so))
+    d = int(np.sum(~sb & ~so))
+    n = a + b + c + d
+    test = mcnemar(b, c, method, threshold)
+    clusters = (
+        pd.DataFrame({"e": episodes, "b": sb & ~so, "c": ~sb & so})
+        .groupby("e", sort=True)
+        .agg(b=("b", "sum"), c=("c", "sum"), n=("b", "size"))
+    )
+    bk, ck, nk = clusters["b"].to_numpy(), clusters["c"].to_numpy(), clusters["n"].to_numpy()
+    clustered = (obuchowski(bk, ck), durkalski(bk, ck, nk), sign_flip(bk, ck, seed=seed))
+    # the difference other - baseline: Tango's interval for (c - b) / n
+    diff = tango(a, c, b, d, confidence)
+    return TableResult(
+        task,
+        a,
+        b,
+        c,
+        d,
+        wilson(a + b, n, confidence),
+        wilson(a + c, n, confidence),
+        diff,
+        test,
+        test.p_value,
+        clustered,
+    )
+
+
+def compare_pairing(
+    pairing: Pairing,
+    run: str = "other",
+    method: str = "auto",
+    threshold: int = DEFAULT_THRESHOLD,
+    confidence: float = 0.95,
+    seed: int = 0,
+) -> Comparison:
+    """Per-task tables, Holm across tasks, and the pooled table of all trials (not a mean of
+    p values). Clusters are episodes: (task, episode)."""
+    f = pairing.frame
+    results = []
+    for task in pairing.task_order:
+        sub = f[f["task"] == task]
+        results.append(
+            _table(
+                task,
+                sub["success_base"].to_numpy(bool),
+                sub["success_other"].to_numpy(bool),
+                sub["episode"].to_numpy(),
+                method,
+                threshold,
+                confidence,
+                seed,
+            )
+        )
+    adjusted = holm([r.mcnemar.p_value for r in results])
+    results = [_replace_holm(r, p) for r, p in zip(results, adjusted, strict=True)]
+    cluster_ids = (f["task"].astype(str) + "/" + f["episode"].astype(str)).to_numpy()
+    pooled = _table(
+        POOLED,
+        f["success_base"].to_numpy(bool),
+        f["success_other"].to_numpy(bool),
+        cluster_ids,
+        method,
+        threshold,
+        confidence,
+        seed,
+    )
+    return Comparison(run, tuple(results), pooled, pairing)
+
+
+def _replace_holm(result: TableResult, p: float) -> TableResult:
+    from dataclasses import replace
+
+    return replace(result, p_holm=p)
+
+
+def stage_rows(
+    label: str, frame: pd.DataFrame, stage_names: Sequence[str], success_col: str = "success"
+) -> StageRow | None:
+    """Conditional stage rates over the trials that report every stage in `stage_names`;
+    the last entry is success given the last stage. None if no trial reports them all."""
+    cols = [f"stage.{s}" for s in stage_names]
+    if not cols or any(c not in frame.columns for c in cols):
+        return None
+    sub = frame.dropna(subset=cols)
+    if len(sub) == 0:
+        return None
+    reached = np.ones(len(sub), dtype=bool)
+    rates = []
+    for name, col in [*zip(stage_names, cols, strict=True), ("success", success_col)]:
+        now = reached & sub[col].to_numpy(bool)
+        rates.append((name, float(now.sum() / reached.sum()) if reached.sum() else float("nan")))
+        reached = now
+    return StageRow(label, len(sub), tuple(rates), float(sub[success_col].to_numpy(bool).mean()))
+
+
+@dataclass(frozen=True)
+class CompareReport:
+    """A baseline run compared with one or more other runs."""
+
+    baseline: Run
+    comparisons: tuple[Comparison, ...]
+    others: tuple[Run, ...]
+    stages: tuple[StageRow, ...] = ()
+    alpha: float = 0.05
+
+
+def stage_names(frame: pd.DataFrame) -> list[str]:
+    """Stage flags in recorded order (columns ``stage.<name>``)."""
+    return [c.removeprefix("stage.") for c in frame.columns if c.startswith("stage.")]
+
+
+def compare_runs(
+    baseline: Run,
+    others: Sequence[Run],
+    allow_partial: bool = False,
+    errors: str = "fail",
+    method: str = "auto",
+    threshold: int = DEFAULT_THRESHOLD,
+    alpha: float = 0.05,
+) -> CompareReport:
+    """Compare each run in `others` with `baseline` (see `pair_runs`, `compare_pairing`), and
+    build the stage table over the baseline's paired trials when stages exist."""
+    if not 0 < alpha < 1:
+        raise EvalHarnessError(f"--alpha must be in (0, 1), got {alpha}")
+    comparisons = []
+    for run in others:
+        pairing = pair_runs(baseline, run, allow_partial, errors)
+        comparisons.append(compare_pairing(pairing, run.label, method, threshold, 1 - alpha))
+    stages = []
+    names = stage_names(baseline.trials)
+    if names and comparisons:
+        keys = set(comparisons[0].pairing.frame["key"])
+        for run in (baseline, *others):
+            row = stage_rows(run.label, run.trials[run.trials["key"].isin(keys)], names)
+            if row is not None:
+                stages.append(row)
+    return CompareReport(baseline, tuple(comparisons), tuple(others), tuple(stages), alpha)

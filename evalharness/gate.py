@@ -1,0 +1,105 @@
+"""The CI gate: a pass/fail decision on a paired comparison."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from evalharness.compare import Comparison, TableResult
+
+REQUIREMENTS = ("no-regression", "improvement")
+
+
+@dataclass(frozen=True)
+class Check:
+    """One checked table: its name, verdict and the reason in words."""
+
+    name: str
+    passed: bool
+    reason: str
+
+
+@dataclass(frozen=True)
+class GateDecision:
+    passed: bool
+    require: str
+    alpha: float
+    checks: tuple[Check, ...]
+
+    @property
+    def summary(self) -> str:
+        verdict = "PASS" if self.passed else "FAIL"
+        failed = [c for c in self.checks if not c.passed]
+        return f"{verdict}: " + (failed[0].reason if failed else self.checks[0].reason)
+
+
+def _describe(t: TableResult, p: float, p_label: str) -> str:
+    return (
+        f"{t.task}: baseline {100 * t.rate_base.estimate:.1f}% -> candidate "
+        f"{100 * t.rate_other.estimate:.1f}% (diff {100 * t.diff.estimate:+.1f} pts, "
+        f"b={t.b} c={t.c}, {p_label}={p:.4g}, {t.mcnemar.method})"
+    )
+
+
+def _check(t: TableResult, require: str, alpha: float, use_holm: bool) -> Check:
+    p = t.p_holm if use_holm else t.mcnemar.p_value
+    label = "p_holm" if use_holm else "p"
+    worse, better = t.c < t.b, t.c > t.b
+    significant = p < alpha
+    text = _describe(t, p, label)
+    if require == "no-regression" or use_holm:
+        if significant and worse:
+            return Check(t.task, False, f"significant regression at alpha={alpha}: {text}")
+        return Check(t.task, True, f"no significant regression at alpha={alpha}: {text}")
+    if significant and better:
+        return Check(t.task, True, f"significant improvement at alpha={alpha}: {text}")
+    return Check(t.task, False, f"improvement not shown at alpha={alpha}: {text}")
+
+
+def decide(
+    comparison: Comparison,
+    alpha: float = 0.05,
+    require: str = "no-regression",
+    per_task: bool = False,
+) -> GateDecision:
+    """Decide on the pooled table (two-sided McNemar; the direction is the sign of c - b).
+
+    no-regression fails when the candidate is significantly worse; improvement fails unless it
+    is significantly better. With per_task, each task is also checked for a significant
+    regression using Holm-adjusted p values (the family being the tasks)."""
+    if require not in REQUIREMENTS:
+        raise ValueError(f"require must be one of {REQUIREMENTS}, got {require!r}")
+    if not 0 < alpha < 1:
+        raise ValueError(f"alpha must be in (0, 1), got {alpha}")
+    checks = [_check(comparison.pooled, require, alpha, use_holm=False)]
+    if per_task:
+        checks += [_check(t, require, alpha, use_holm=True) for t in comparison.tasks]
+    return GateDecision(all(c.passed for c in checks), require, alpha, tuple(checks))
+
+
+def junit_xml(decision: GateDecision, suite_name: str = "evalharness.gate") -> str:
+    """A JUnit XML report: one test case per checked table."""
+    from xml.sax.saxutils import escape, quoteattr
+
+    failures = sum(not c.passed for c in decision.checks)
+    lines = [
+        '<?xml version="1.0" encoding="UTF-8"?>',
+        f'<testsuites name={quoteattr(suite_name)} tests="{len(decision.checks)}" '
+        f'failures="{failures}">',
+        f'  <testsuite name={quoteattr(suite_name)} tests="{len(decision.checks)}" '
+        f'failures="{failures}" errors="0">',
+    ]
+    for c in decision.checks:
+        name = quoteattr(f"{decision.require}[{c.name}]")
+        if c.passed:
+            lines.append(
+                f'    <testcase classname="evalharness.gate" name={name}>'
+                f"<system-out>{escape(c.reason)}</system-out></testcase>"
+            )
+        else:
+            lines.append(
+                f'    <testcase classname="evalharness.gate" name={name}>'
+                f"<failure message={quoteattr(c.reason)}>{escape(c.reason)}</failure>"
+                "</testcase>"
+            )
+    lines += ["  </testsuite>", "</testsuites>", ""]
+    return "\n".join(lines)

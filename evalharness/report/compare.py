@@ -1,0 +1,303 @@
+"""Rendering comparisons: terminal table, Markdown, LaTeX (booktabs), CSV and JSON."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+from collections.abc import Sequence
+from typing import Any
+
+from evalharness.compare import CompareReport, Comparison, StageRow, TableResult
+from evalharness.record.reader import Run
+from evalharness.report.tables import pct, render
+
+FORMATS = ("table", "md", "latex", "csv", "json")
+
+
+def _p(p: float) -> str:
+    if p != p:
+        return "-"
+    return f"{p:.2e}" if p < 1e-3 else f"{p:.4f}"
+
+
+def _ci(low: float, high: float, scale: float = 100) -> str:
+    return f"[{low * scale:.1f}, {high * scale:.1f}]"
+
+
+def _describe_run(run: Run) -> str:
+    pol = run.info["policy"]
+    ck = f" @ {pol['checkpoint']}" if pol.get("checkpoint") else ""
+    return f"{run.label} ({pol['spec']}{ck}, {len(run.trials)} trials)"
+
+
+def _notes(c: Comparison) -> list[str]:
+    p = c.pairing
+    notes = [f"paired trials: {len(p.frame)}"]
+    if p.dropped_base or p.dropped_other:
+        notes.append(f"dropped (unpaired): {p.dropped_base} baseline, {p.dropped_other} other")
+    notes.append(
+        f"errors/timeouts: {p.errors_base} baseline, {p.errors_other} other"
+        + (f" ({p.excluded} pairs excluded)" if p.excluded else " (counted as failures)")
+    )
+    return notes
+
+
+_HEADERS = [
+    "task",
+    "n",
+    "baseline %",
+    "other %",
+    "a",
+    "b",
+    "c",
+    "d",
+    "diff pts [95% CI]",
+    "p",
+    "method",
+    "p_holm",
+    "p_clust",
+]
+
+
+def _row(t: TableResult, star: float) -> list[str]:
+    mark = "*" if t.mcnemar.p_value < star else ""
+    return [
+        t.task,
+        str(t.n),
+        f"{pct(t.rate_base.estimate)} {_ci(t.rate_base.low, t.rate_base.high)}",
+        f"{pct(t.rate_other.estimate)} {_ci(t.rate_other.low, t.rate_other.high)}",
+        str(t.a),
+        str(t.b),
+        str(t.c),
+        str(t.d),
+        f"{100 * t.diff.estimate:+.1f} {_ci(t.diff.low, t.diff.high)}",
+        _p(t.mcnemar.p_value) + mark,
+        t.mcnemar.method,
+        _p(t.p_holm),
+        _p(t.p_clustered),
+    ]
+
+
+def _stage_table(rows: Sequence[StageRow]) -> tuple[list[str], list[list[str]]]:
+    names = [name for name, _ in rows[0].stages]
+    headers = ["run", "n", *[f"{n} | prev" if i else n for i, n in enumerate(names)], "overall"]
+    body = [[r.run, str(r.n), *[pct(v) for _, v in r.stages], pct(r.overall)] for r in rows]
+    return headers, body
+
+
+def render_text(report: CompareReport) -> str:
+    out = [f"baseline: {_describe_run(report.baseline)}"]
+    for run, c in zip(report.others, report.comparisons, strict=True):
+        out += ["", f"other:    {_describe_run(run)}", *(f"  {n}" for n in _notes(c)), ""]
+        rows = [_row(t, report.alpha) for t in [*c.tasks, c.pooled]]
+        out.append(render(_HEADERS, rows, align="lrrrrrrrrrlrr"))
+    out.append("")
+    out.append(
+        f"* p < {report.alpha}. a: both succeed, b: only baseline, c: only other, d: both "
+        "fail. p: McNemar (method per row); p_holm: Holm across tasks; p_clust: "
+        "Obuchowski clustered test over episodes. diff: other - baseline, Tango interval."
+    )
+    if report.stages:
+        headers, body = _stage_table(report.stages)
+        out += [
+            "",
+            "stages (each conditional on the previous one):",
+            render(headers, body, align="l" + "r" * (len(headers) - 1)),
+        ]
+    return "\n".join(out)
+
+
+def _md_table(headers: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
+    lines = ["| " + " | ".join(headers) + " |", "|" + "---|" * len(headers)]
+    lines += ["| " + " | ".join(r) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def render_markdown(report: CompareReport) -> str:
+    out = [f"**Baseline:** {_describe_run(report.baseline)}"]
+    for run, c in zip(report.others, report.comparisons, strict=True):
+        out += ["", f"### {_describe_run(run)}", "", *(f"- {n}" for n in _notes(c)), ""]
+        out.append(_md_table(_HEADERS, [_row(t, report.alpha) for t in [*c.tasks, c.pooled]]))
+    if report.stages:
+        headers, body = _stage_table(report.stages)
+        out += [
+            "",
+            "**Stages** (each conditional on the previous one)",
+            "",
+            _md_table(headers, body),
+        ]
+    return "\n".join(out) + "\n"
+
+
+def _latex_escape(text: str) -> str:
+    for a, b in (
+        ("\\", r"\textbackslash{}"),
+        ("_", r"\_"),
+        ("%", r"\%"),
+        ("&", r"\&"),
+        ("#", r"\#"),
+    ):
+        text = text.replace(a, b)
+    return text
+
+
+def render_latex(report: CompareReport) -> str:
+    """Runs as rows, tasks (+ Average) as columns, success rates in %; per column the best
+    value in bold and the second best underlined; McNemar p values against the baseline in
+    small type under each non-baseline value."""
+    tasks = (
+        [t.task for t in report.comparisons[0].tasks] + ["Average"] if report.comparisons else []
+    )
+    runs = [report.baseline, *report.others]
+    rates: list[list[float]] = []
+    pvals: list[list[float | None]] = []
+    for i, _ in enumerate(runs):
+        if i == 0:
+            c0 = report.comparisons[0]
+            rates.append([t.rate_base.estimate for t in [*c0.tasks, c0.pooled]])
+            pvals.append([None] * len(tasks))
+        else:
+            c = report.comparisons[i - 1]
+            rates.append([t.rate_other.estimate for t in [*c.tasks, c.pooled]])
+            pvals.append([t.mcnemar.p_value for t in [*c.tasks, c.pooled]])
+    lines = [
+        r"\begin{tabular}{l" + "c" * len(tasks) + "}",
+        r"\toprule",
+        "Model & " + " & ".join(_latex_escape(t) for t in tasks) + r" \\",
+        r"\midrule",
+    ]
+    for i, run in enumerate(runs):
+        cells = []
+        for j in range(len(tasks)):
+            column = sorted({round(r[j], 10) for r in rates}, reverse=True)
+            value = f"{100 * rates[i][j]:.1f}"
+            if round(rates[i][j], 10) == column[0]:
+                value = rf"\textbf{{{value}}}"
+            elif len(column) > 1 and round(rates[i][j], 10) == column[1]:
+                value = rf"\underline{{{value}}}"
+            p = pvals[i][j]
+            if p is not None:
+                value += rf" {{\scriptsize ($p$={_p(p)})}}"
+            cells.append(value)
+        lines.append(_latex_escape(run.label) + " & " + " & ".join(cells) + r" \\")
+    lines += [r"\bottomrule", r"\end{tabular}", ""]
+    return "\n".join(lines)
+
+
+def render_csv(report: CompareReport) -> str:
+    buf = io.StringIO()
+    writer = csv.writer(buf, lineterminator="\n")
+    fields = [
+        "baseline",
+        "run",
+        "task",
+        "n",
+        "a",
+        "b",
+        "c",
+        "d",
+        "success_baseline",
+        "success_other",
+        "diff",
+        "diff_low",
+        "diff_high",
+        "statistic",
+        "p_value",
+        "method",
+        "p_holm",
+        "p_clustered",
+    ]
+    writer.writerow(fields)
+    for run, c in zip(report.others, report.comparisons, strict=True):
+        for t in [*c.tasks, c.pooled]:
+            j = t.to_json()
+            writer.writerow(
+                [
+                    report.baseline.label,
+                    run.label,
+                    t.task,
+                    t.n,
+                    t.a,
+                    t.b,
+                    t.c,
+                    t.d,
+                    j["success_baseline"],
+                    j["success_other"],
+                    t.diff.estimate,
+                    t.diff.low,
+                    t.diff.high,
+                    j["statistic"],
+                    t.mcnemar.p_value,
+                    t.mcnemar.method,
+                    t.p_holm,
+                    j["p_clustered"],
+                ]
+            )
+    return buf.getvalue()
+
+
+def _clean(obj: Any) -> Any:
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    if isinstance(obj, dict):
+        return {k: _clean(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_clean(v) for v in obj]
+    return obj
+
+
+def report_json(report: CompareReport) -> dict[str, Any]:
+    def run_json(run: Run) -> dict[str, Any]:
+        return {
+            "path": str(run.path),
+            "label": run.label,
+            "policy": run.info["policy"],
+            "suite": run.info["suite"]["name"],
+            "seed": run.info["seed"],
+            "manifest_digest": run.info["suite"]["manifest_digest"],
+        }
+
+    return _clean(
+        {
+            "baseline": run_json(report.baseline),
+            "alpha": report.alpha,
+            "comparisons": [
+                {
+                    "run": run_json(run),
+                    "paired": len(c.pairing.frame),
+                    "dropped": {
+                        "baseline": c.pairing.dropped_base,
+                        "other": c.pairing.dropped_other,
+                    },
+                    "errors": {
+                        "baseline": c.pairing.errors_base,
+                        "other": c.pairing.errors_other,
+                        "excluded_pairs": c.pairing.excluded,
+                    },
+                    "tasks": [t.to_json() for t in c.tasks],
+                    "pooled": c.pooled.to_json(),
+                }
+                for run, c in zip(report.others, report.comparisons, strict=True)
+            ],
+            "stages": [
+                {"run": s.run, "n": s.n, "conditional": dict(s.stages), "overall": s.overall}
+                for s in report.stages
+            ],
+        }
+    )
+
+
+def render_report(report: CompareReport, fmt: str) -> str:
+    if fmt == "table":
+        return render_text(report)
+    if fmt == "md":
+        return render_markdown(report)
+    if fmt == "latex":
+        return render_latex(report)
+    if fmt == "csv":
+        return render_csv(report)
+    if fmt == "json":
+        return json.dumps(report_json(report), indent=2) + "\n"
+    raise ValueError(f"unknown format {fmt!r}")

@@ -1,0 +1,78 @@
+"""McNemar's test for paired binary outcomes.
+
+Inputs are the discordant counts of a paired 2x2 table [[a, b], [c, d]]: b = pairs where only A
+succeeds, c = pairs where only B succeeds (a and d carry no information about the difference).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+from scipy import stats
+
+Method = Literal["auto", "exact", "yates", "chi2", "midp"]
+METHODS: tuple[str, ...] = ("auto", "exact", "yates", "chi2", "midp")
+DEFAULT_THRESHOLD = 25
+
+
+@dataclass(frozen=True, slots=True)
+class McNemarResult:
+    """Result of McNemar's test.
+
+    b, c: discordant counts. statistic: the chi-square statistic for `yates` / `chi2`, the count
+    min(b, c) for `exact` / `midp`, None when b + c = 0. p_value: two-sided.
+    method: the method actually used ('exact', 'midp', 'yates', 'chi2', or 'none' when there
+    is no discordant pair and p = 1 by definition). requested: the method asked for.
+    """
+
+    b: int
+    c: int
+    statistic: float | None
+    p_value: float
+    method: str
+    requested: str
+
+    @property
+    def n_discordant(self) -> int:
+        return self.b + self.c
+
+
+def _exact_p(b: int, c: int) -> float:
+    n = b + c
+    return min(1.0, 2.0 * float(stats.binom.cdf(min(b, c), n, 0.5)))
+
+
+def mcnemar(
+    b: int, c: int, method: str = "auto", threshold: int = DEFAULT_THRESHOLD
+) -> McNemarResult:
+    """McNemar's test on discordant counts b, c.
+
+    auto (the study's rule): p = 1 when b + c = 0; exact binomial when b + c < threshold;
+    Yates-corrected chi-square otherwise. exact: 2 * P(X <= min(b, c)), X ~ Bin(b + c, 1/2),
+    capped at 1. midp: exact - P(X = b) (1 - P(X = b)/2 when b = c; Fagerland et al. 2013).
+    yates: max(|b - c| - 1, 0)^2 / (b + c), R's convention at b = c. chi2: (b - c)^2 / (b + c).
+    Chi-square p values use the survival function (no underflow to 0).
+    """
+    for name, value in (("b", b), ("c", c)):
+        if isinstance(value, bool) or int(value) != value or value < 0:
+            raise ValueError(f"{name} must be a non-negative integer, got {value!r}")
+    b, c = int(b), int(c)
+    if method not in METHODS:
+        raise ValueError(f"unknown McNemar method {method!r}; choose from {', '.join(METHODS)}")
+    if threshold < 1:
+        raise ValueError(f"threshold must be >= 1, got {threshold}")
+    n = b + c
+    if n == 0:
+        return McNemarResult(b, c, None, 1.0, "none", method)
+    used = method
+    if method == "auto":
+        used = "exact" if n < threshold else "yates"
+    if used == "exact":
+        return McNemarResult(b, c, float(min(b, c)), _exact_p(b, c), used, method)
+    if used == "midp":
+        point = float(stats.binom.pmf(b, n, 0.5))
+        p = 1.0 - point / 2 if b == c else _exact_p(b, c) - point
+        return McNemarResult(b, c, float(min(b, c)), min(1.0, p), used, method)
+    x2 = max(abs(b - c) - 1, 0) ** 2 / n if used == "yates" else (b - c) ** 2 / n
+    return McNemarResult(b, c, float(x2), float(stats.chi2.sf(x2, 1)), used, method)
