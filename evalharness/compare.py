@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -218,39 +218,45 @@ class Comparison:
     pairing: Pairing = field(repr=False)
 
 
+@dataclass(frozen=True)
+class TableOptions:
+    """How tables are tested: McNemar method and threshold, interval confidence, the seed of
+    the sign-flip test, and whether to run the clustered tests at all."""
+
+    method: str = "auto"
+    threshold: int = DEFAULT_THRESHOLD
+    confidence: float = 0.95
+    seed: int = 0
+    clustered: bool = True
+
+
 def _table(
-    task: str,
-    sb: np.ndarray,
-    so: np.ndarray,
-    episodes: np.ndarray,
-    method: str,
-    threshold: int,
-    confidence: float,
-    seed: int,
+    task: str, sb: np.ndarray, so: np.ndarray, clusters: np.ndarray, opts: TableOptions
 ) -> TableResult:
-    a = int(np.sum(sb & so))
-    b = int(np.sum(sb & ~so))
-    c = int(np.sum(~sb & so))
-    d = int(np.sum(~sb & ~so))
+    """Test one paired table; `sb`, `so` are the success vectors (shape (n,)), `clusters` the
+    episode id of each pair."""
+    a, b = int(np.sum(sb & so)), int(np.sum(sb & ~so))
+    c, d = int(np.sum(~sb & so)), int(np.sum(~sb & ~so))
     n = a + b + c + d
-    test = mcnemar(b, c, method, threshold)
-    clusters = (
-        pd.DataFrame({"e": episodes, "b": sb & ~so, "c": ~sb & so})
-        .groupby("e", sort=True)
-        .agg(b=("b", "sum"), c=("c", "sum"), n=("b", "size"))
-    )
-    bk, ck, nk = clusters["b"].to_numpy(), clusters["c"].to_numpy(), clusters["n"].to_numpy()
-    clustered = (obuchowski(bk, ck), durkalski(bk, ck, nk), sign_flip(bk, ck, seed=seed))
-    # the difference other - baseline: Tango's interval for (c - b) / n
-    diff = tango(a, c, b, d, confidence)
+    test = mcnemar(b, c, opts.method, opts.threshold)
+    clustered: tuple[ClusteredResult, ...] = ()
+    if opts.clustered:
+        per = (
+            pd.DataFrame({"e": clusters, "b": sb & ~so, "c": ~sb & so})
+            .groupby("e", sort=True)
+            .agg(b=("b", "sum"), c=("c", "sum"), n=("b", "size"))
+        )
+        bk, ck, nk = per["b"].to_numpy(), per["c"].to_numpy(), per["n"].to_numpy()
+        clustered = (obuchowski(bk, ck), durkalski(bk, ck, nk), sign_flip(bk, ck, opts.seed))
+    diff = tango(a, c, b, d, opts.confidence)  # other - baseline = (c - b) / n
     return TableResult(
         task,
         a,
         b,
         c,
         d,
-        wilson(a + b, n, confidence),
-        wilson(a + c, n, confidence),
+        wilson(a + b, n, opts.confidence),
+        wilson(a + c, n, opts.confidence),
         diff,
         test,
         test.p_value,
@@ -259,15 +265,11 @@ def _table(
 
 
 def compare_pairing(
-    pairing: Pairing,
-    run: str = "other",
-    method: str = "auto",
-    threshold: int = DEFAULT_THRESHOLD,
-    confidence: float = 0.95,
-    seed: int = 0,
+    pairing: Pairing, run: str = "other", opts: TableOptions | None = None
 ) -> Comparison:
     """Per-task tables, Holm across tasks, and the pooled table of all trials (not a mean of
     p values). Clusters are episodes: (task, episode)."""
+    opts = opts or TableOptions()
     f = pairing.frame
     results = []
     for task in pairing.task_order:
@@ -278,32 +280,20 @@ def compare_pairing(
                 sub["success_base"].to_numpy(bool),
                 sub["success_other"].to_numpy(bool),
                 sub["episode"].to_numpy(),
-                method,
-                threshold,
-                confidence,
-                seed,
+                opts,
             )
         )
     adjusted = holm([r.mcnemar.p_value for r in results])
-    results = [_replace_holm(r, p) for r, p in zip(results, adjusted, strict=True)]
+    results = [replace(r, p_holm=p) for r, p in zip(results, adjusted, strict=True)]
     cluster_ids = (f["task"].astype(str) + "/" + f["episode"].astype(str)).to_numpy()
     pooled = _table(
         POOLED,
         f["success_base"].to_numpy(bool),
         f["success_other"].to_numpy(bool),
         cluster_ids,
-        method,
-        threshold,
-        confidence,
-        seed,
+        opts,
     )
     return Comparison(run, tuple(results), pooled, pairing)
-
-
-def _replace_holm(result: TableResult, p: float) -> TableResult:
-    from dataclasses import replace
-
-    return replace(result, p_holm=p)
 
 
 def stage_rows(
@@ -358,7 +348,8 @@ def compare_runs(
     comparisons = []
     for run in others:
         pairing = pair_runs(baseline, run, allow_partial, errors)
-        comparisons.append(compare_pairing(pairing, run.label, method, threshold, 1 - alpha))
+        opts = TableOptions(method, threshold, confidence=1 - alpha)
+        comparisons.append(compare_pairing(pairing, run.label, opts))
     stages = []
     names = stage_names(baseline.trials)
     if names and comparisons:

@@ -77,7 +77,7 @@ def newcombe_paired(a: int, b: int, c: int, d: int, confidence: float = 0.95) ->
     p1, p2 = (a + b) / n, (a + c) / n
     w1, w2 = wilson(a + b, n, confidence), wilson(a + c, n, confidence)
     denom = math.sqrt((a + b) * (c + d) * (a + c) * (b + d))
-    cross = a * d - b * c
+    cross: float = a * d - b * c
     if cross > 0:
         cross = max(cross - n / 2, 0.0)
     phi = cross / denom if denom > 0 else 0.0
