@@ -26,7 +26,7 @@ class TrialRecord:
         died; `error` holds the reason) or "timeout" (exceeded --trial-timeout). A trial that is
         not "ok" has success False; it is recorded, never dropped.
     stages: per stage flag, whether it was reached at any step of the trial.
-    metrics: numeric values: the suite's last reported values and the policy's trial_metrics().
+    metrics: numeric values: the suite's end-of-trial metrics() and the policy's trial_metrics().
     steps: env steps executed. duration_s: wall-clock seconds (informational only).
     """
 
@@ -105,6 +105,7 @@ def run_trial(trial: Trial, env: TaskEnv, policy: Any, adapter: str) -> TrialRec
     steps = 0
     success = False
     stages: dict[str, bool] = dict.fromkeys(env.stage_names, False)
+    pending = set(env.stage_names)  # stages not reached yet
     metrics: dict[str, float] = {}
     try:
         obs = env.reset(trial)
@@ -116,11 +117,14 @@ def run_trial(trial: Trial, env: TaskEnv, policy: Any, adapter: str) -> TrialRec
                 steps += 1
                 obs = result.obs
                 success = result.success
-                for name, reached in result.stages.items():
-                    stages[name] = stages.get(name, False) or bool(reached)
-                metrics.update(result.metrics)
+                if pending:
+                    for name, reached in result.stages.items():
+                        if reached and name in pending:
+                            stages[name] = True
+                            pending.discard(name)
                 if success or steps >= trial.horizon:
                     break
+        metrics.update(env.metrics())
         extra = getattr(policy, "trial_metrics", None)
         if callable(extra):
             metrics.update({k: float(v) for k, v in extra().items()})

@@ -13,8 +13,8 @@ from __future__ import annotations
 
 import importlib
 from collections.abc import Mapping
-from dataclasses import dataclass, field
-from typing import Any, Protocol
+from dataclasses import dataclass
+from typing import Any, NamedTuple, Protocol
 
 import numpy as np
 
@@ -22,19 +22,16 @@ from evalharness.errors import EvalHarnessError, did_you_mean
 from evalharness.scenarios import Trial
 
 
-@dataclass(frozen=True, slots=True)
-class StepResult:
-    """What the harness reads after every env step.
+class StepResult(NamedTuple):
+    """What the harness reads after every env step (a NamedTuple: cheap on the hot path).
 
     stages: flags reached at this step (e.g. {"grasped": True}); the rollout keeps, per flag,
         whether it was ever reached during the trial.
-    metrics: numeric values; the rollout keeps the last value of each.
     """
 
     obs: Any
     success: bool
-    stages: Mapping[str, bool] = field(default_factory=dict)
-    metrics: Mapping[str, float] = field(default_factory=dict)
+    stages: Mapping[str, bool]
 
 
 class TaskEnv(Protocol):
@@ -50,6 +47,10 @@ class TaskEnv(Protocol):
         ...
 
     def step(self, action: np.ndarray) -> StepResult: ...
+
+    def metrics(self) -> dict[str, float]:
+        """Numeric values describing the state at the end of the trial (recorded per trial)."""
+        ...
 
     def close(self) -> None: ...
 

@@ -73,6 +73,8 @@ class MetaWorldTaskEnv:
         if task not in _NO_GRASP:
             stages.append("grasped")
         self.stage_names = tuple(stages)
+        self._approach, self._grasp = "near_object" in stages, "grasped" in stages
+        self._info: dict[str, Any] = {}
 
     def reset(self, trial: Trial) -> np.ndarray:
         env = self._env
@@ -82,23 +84,24 @@ class MetaWorldTaskEnv:
         env.np_random = generator(trial.seeds.scene)
         obs, _ = env.reset()
         env._freeze_rand_vec = True
+        self._info = {}
         return obs
 
     def step(self, action: np.ndarray) -> StepResult:
         obs, _reward, _terminated, _truncated, info = self._env.step(
             np.asarray(action, dtype=np.float32)
         )
+        self._info = info
         stages = {}
-        if "near_object" in self.stage_names:
+        if self._approach:
             stages["near_object"] = bool(info["near_object"])
-        if "grasped" in self.stage_names:
+        if self._grasp:
             stages["grasped"] = bool(info["grasp_success"])
-        return StepResult(
-            obs=obs,
-            success=bool(info["success"]),
-            stages=stages,
-            metrics={"obj_to_target": float(info.get("obj_to_target", np.nan))},
-        )
+        return StepResult(obs, bool(info["success"]), stages)
+
+    def metrics(self) -> dict[str, float]:
+        """Distance of the object to its target at the end of the trial."""
+        return {"obj_to_target": float(self._info.get("obj_to_target", np.nan))}
 
     def close(self) -> None:
         self._env.close()
