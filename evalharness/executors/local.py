@@ -89,6 +89,9 @@ def worker_main(conn: Connection, spec: WorkerSpec) -> None:
 
 
 class _Worker:
+    """A worker process and the trials sent to it but not yet returned (FIFO: the first one
+    is running, the others wait in its pipe so the worker never idles between trials)."""
+
     def __init__(self, ctx: Any, spec: WorkerSpec) -> None:
         parent, child = ctx.Pipe()
         self.conn: Connection = parent
@@ -96,15 +99,24 @@ class _Worker:
         self.process.start()
         child.close()
         self.ready = False
-        self.trial: Trial | None = None
-        self.started = 0.0
+        self.inflight: deque[Trial] = deque()
+        self.started = 0.0  # when the running trial (inflight[0]) started
         self.last_task: str | None = None
 
+    @property
+    def running(self) -> Trial | None:
+        return self.inflight[0] if self.inflight else None
+
     def send(self, trial: Trial) -> None:
-        self.trial = trial
-        self.started = time.monotonic()
+        if not self.inflight:
+            self.started = time.monotonic()
+        self.inflight.append(trial)
         self.last_task = trial.key.task
         self.conn.send(trial)
+
+    def finished(self) -> None:
+        self.inflight.popleft()
+        self.started = time.monotonic()
 
     def kill(self) -> None:
         if self.process.is_alive():
@@ -135,12 +147,20 @@ class _Queue:
     def __len__(self) -> int:
         return sum(len(q) for q in self.by_task.values())
 
+    def push_front(self, trials: Sequence[Trial]) -> None:
+        """Give back trials that were sent to a worker but never started."""
+        for trial in reversed(trials):
+            self.by_task.setdefault(trial.key.task, deque()).appendleft(trial)
+
     def pop(self, last_task: str | None, busy_tasks: set[str]) -> Trial:
         if last_task is not None and self.by_task.get(last_task):
             return self.by_task[last_task].popleft()
         nonempty = [t for t, q in self.by_task.items() if q]
         free = [t for t in nonempty if t not in busy_tasks]
         return self.by_task[(free or nonempty)[0]].popleft()
+
+
+PREFETCH = 2  # trials sent ahead to each worker: the running one and the next
 
 
 def _default_start_method() -> str:
@@ -201,44 +221,39 @@ class LocalExecutor:
     def _loop(
         self, queue: _Queue, pool: list[_Worker], on_record: Callable[[TrialRecord], None]
     ) -> None:
-        while len(queue) or any(w.trial is not None for w in pool):
-            busy = {w.trial.key.task for w in pool if w.trial is not None}
+        while len(queue) or any(w.inflight for w in pool):
+            busy = {t.key.task for w in pool for t in w.inflight}
             for worker in pool:
-                if worker.ready and worker.trial is None and len(queue):
+                while worker.ready and len(worker.inflight) < PREFETCH and len(queue):
                     trial = queue.pop(worker.last_task, busy)
                     busy.add(trial.key.task)
                     worker.send(trial)
             waitables: list[Any] = [w.conn for w in pool] + [w.process.sentinel for w in pool]
-            timeout = self._next_deadline(pool)
-            ready = set(wait(waitables, timeout=timeout))
+            ready = set(wait(waitables, timeout=self._next_deadline(pool)))
             for index, worker in enumerate(pool):
                 if worker.conn in ready:
                     try:
                         kind, payload = worker.conn.recv()
                     except (EOFError, OSError):
-                        pool[index] = self._replace(worker, on_record, "worker process died")
+                        pool[index] = self._replace(worker, queue, on_record, "worker process died")
                         continue
                     if kind == "fatal":
                         raise EvalHarnessError(f"worker could not start: {payload}")
                     if kind == "ready":
                         worker.ready = True
                     elif kind == "result":
-                        worker.trial = None
+                        worker.finished()
                         on_record(payload)
                 elif worker.process.sentinel in ready:
-                    pool[index] = self._replace(worker, on_record, "worker process died")
+                    pool[index] = self._replace(worker, queue, on_record, "worker process died")
                 elif self._expired(worker):
-                    pool[index] = self._replace(
-                        worker,
-                        on_record,
-                        f"trial exceeded --trial-timeout {self.trial_timeout}s",
-                        status=TIMEOUT,
-                    )
+                    reason = f"trial exceeded --trial-timeout {self.trial_timeout}s"
+                    pool[index] = self._replace(worker, queue, on_record, reason, TIMEOUT)
 
     def _next_deadline(self, pool: list[_Worker]) -> float | None:
         if self.trial_timeout is None:
             return None
-        starts = [w.started for w in pool if w.trial is not None]
+        starts = [w.started for w in pool if w.inflight]
         if not starts:
             return None
         return max(0.0, min(starts) + self.trial_timeout - time.monotonic()) + 0.01
@@ -246,24 +261,28 @@ class LocalExecutor:
     def _expired(self, worker: _Worker) -> bool:
         return (
             self.trial_timeout is not None
-            and worker.trial is not None
+            and bool(worker.inflight)
             and time.monotonic() - worker.started > self.trial_timeout
         )
 
     def _replace(
         self,
         worker: _Worker,
+        queue: _Queue,
         on_record: Callable[[TrialRecord], None],
         reason: str,
         status: str = ERROR,
     ) -> _Worker:
-        """Record the worker's in-flight trial as failed, and start a fresh worker."""
-        trial, started = worker.trial, worker.started
+        """Record the worker's running trial as failed, give its waiting trials back to the
+        queue, and start a fresh worker."""
+        trial, started = worker.running, worker.started
+        waiting = list(worker.inflight)[1:]
         worker.kill()
         code = worker.process.exitcode
         self.deaths += 1
         if trial is None and not worker.ready:
             raise EvalHarnessError(f"worker process died while starting (exit code {code})")
+        queue.push_front(waiting)
         replacement = _Worker(self._ctx, self.spec)
         if trial is not None:
             detail = reason if status == TIMEOUT else f"{reason} (exit code {code})"
