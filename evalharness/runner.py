@@ -7,6 +7,7 @@ import os
 import platform
 import re
 import sys
+import tempfile
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
@@ -16,7 +17,8 @@ from typing import Any
 from evalharness import SCHEMA_VERSION, __version__
 from evalharness.errors import EvalHarnessError
 from evalharness.executors.local import LocalExecutor, WorkerSpec
-from evalharness.record.writer import RunWriter
+from evalharness.record.reader import Run, read_run
+from evalharness.record.writer import RunWriter, copy_run
 from evalharness.rollout import TrialRecord
 from evalharness.scenarios import Scenario, Trial
 from evalharness.suites import Suite, adapter_modules, check_tasks, load_adapter, package_version
@@ -35,7 +37,23 @@ class RunConfig:
     trial_timeout: float | None = None
     repeat: int = 0
     force: bool = False
+    resume: bool = False
+    max_errors: int | None = None
     command: str = ""
+
+
+class RunStopped(EvalHarnessError):
+    """The run was stopped by --max-errors (exit code 3). The run file stays valid."""
+
+    exit_code = 3
+
+
+class RunInterrupted(Exception):
+    """Ctrl-C or SIGTERM: the run file was closed validly with `recorded` of `planned` trials."""
+
+    def __init__(self, out: Path, recorded: int, planned: int) -> None:
+        super().__init__(f"interrupted: {recorded} of {planned} trials recorded in {out}")
+        self.out, self.recorded, self.planned = out, recorded, planned
 
 
 def default_out(policy: str, scenario: Scenario) -> Path:
@@ -60,8 +78,11 @@ def checkpoint_digest(path: str | None) -> str | None:
     return "sha256:" + digest.hexdigest()
 
 
-def check_output(out: Path, force: bool) -> None:
-    if out.exists() and not force:
+def check_output(out: Path, force: bool, resume: bool = False) -> None:
+    """Refuse to overwrite (unless force or resume) and check the directory can be written."""
+    if out.exists() and out.is_dir():
+        raise EvalHarnessError(f"output path {out} is a directory")
+    if out.exists() and not (force or resume):
         raise EvalHarnessError(
             f"output file {out} already exists; pass --resume to continue it or --force to"
             " replace it"
@@ -71,8 +92,13 @@ def check_output(out: Path, force: bool) -> None:
         parent.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise EvalHarnessError(f"cannot create output directory {parent}: {exc.strerror}") from None
-    if not os.access(parent, os.W_OK):
-        raise EvalHarnessError(f"output directory {parent} is not writable")
+    try:  # a real probe: os.access says yes to root even on a read-only file system
+        with tempfile.NamedTemporaryFile(dir=parent, prefix=".evalharness-probe-"):
+            pass
+    except OSError as exc:
+        raise EvalHarnessError(
+            f"output directory {parent} is not writable: {exc.strerror}"
+        ) from None
 
 
 def run_info(cfg: RunConfig, suite: Suite) -> dict[str, Any]:
@@ -112,19 +138,65 @@ def run_info(cfg: RunConfig, suite: Suite) -> dict[str, Any]:
 
 @dataclass(frozen=True)
 class PreparedRun:
-    """A validated run, ready to execute: the planned trials and the run file's metadata."""
+    """A validated run, ready to execute.
+
+    trials: the trials still to run (all planned ones, or the missing ones when resuming).
+    previous: the recovered content of the run file being resumed, or None.
+    """
 
     cfg: RunConfig
     trials: list[Trial]
     info: dict[str, Any]
     executor: LocalExecutor
+    planned: int
+    previous: Run | None = None
+
+
+_RESUME_FIELDS = (
+    ("policy", ("policy", "spec")),
+    ("policy args", ("policy", "args")),
+    ("checkpoint", ("policy", "checkpoint")),
+    ("checkpoint content", ("policy", "checkpoint_digest")),
+    ("suite", ("suite", "name")),
+    ("scenario (trial manifest)", ("suite", "manifest_digest")),
+    ("seed", ("seed",)),
+    ("noise repeat", ("repeat",)),
+)
+
+
+def _get(info: Mapping[str, Any], path: tuple[str, ...]) -> Any:
+    value: Any = info
+    for part in path:
+        value = value.get(part) if isinstance(value, Mapping) else None
+    return value
+
+
+def settings_differences(old: Mapping[str, Any], new: Mapping[str, Any]) -> list[str]:
+    """What differs between the run info of a file and of a new run (for --resume)."""
+    return [
+        f"{label}: file has {_get(old, path)!r}, this run {_get(new, path)!r}"
+        for label, path in _RESUME_FIELDS
+        if _get(old, path) != _get(new, path)
+    ]
+
+
+def _previous(cfg: RunConfig, info: dict[str, Any]) -> Run | None:
+    if not (cfg.resume and cfg.out.exists()):
+        return None
+    old = read_run(cfg.out)
+    diffs = settings_differences(old.info, info)
+    if diffs:
+        raise EvalHarnessError(f"cannot resume {cfg.out}: settings differ ({'; '.join(diffs)})")
+    return old
 
 
 def prepare(cfg: RunConfig) -> PreparedRun:
     """Validate everything a run needs before any trial starts; raise EvalHarnessError."""
     from evalharness.policies.loader import build_policy
 
-    check_output(cfg.out, cfg.force)
+    check_output(cfg.out, cfg.force, cfg.resume)
+    if cfg.max_errors is not None and cfg.max_errors < 0:
+        raise EvalHarnessError(f"--max-errors must be >= 0, got {cfg.max_errors}")
     trials = cfg.scenario.trials(cfg.repeat)
     spec = WorkerSpec(cfg.scenario.adapter, cfg.policy, cfg.checkpoint, dict(cfg.policy_args))
     executor = LocalExecutor(
@@ -137,28 +209,77 @@ def prepare(cfg: RunConfig) -> PreparedRun:
         policy = build_policy(cfg.policy, cfg.checkpoint, cfg.policy_args)  # fail fast
         policy.close()
         info = run_info(cfg, suite)
+        info["command"] = cfg.command or " ".join(sys.argv)
+        previous = _previous(cfg, info)
     except BaseException:
         executor.shutdown()
         raise
-    info["command"] = cfg.command or " ".join(sys.argv)
-    return PreparedRun(cfg, trials, info, executor)
+    todo = trials
+    if previous is not None:
+        done = set(previous.trials["key"]) if len(previous.trials) else set()
+        todo = [t for t in trials if _key(t) not in done]
+        resumes = [
+            *previous.info.get("resumes", []),
+            {
+                "command": info["command"],
+                "started_at": info["started_at"],
+                "recovered": len(previous.records),
+                "versions": info["versions"],
+            },
+        ]
+        info = {**previous.info, "resumes": resumes}
+    if not todo:
+        executor.shutdown()
+    return PreparedRun(cfg, todo, info, executor, len(trials), previous)
+
+
+def _key(trial: Trial) -> str:
+    return str(trial.key) + (f"#{trial.repeat}" if trial.repeat else "")
+
+
+def _open_writer(prepared: PreparedRun) -> RunWriter:
+    cfg, previous = prepared.cfg, prepared.previous
+    if previous is None:
+        return RunWriter(cfg.out, prepared.info, cfg.scenario.source_text, cfg.scenario.manifest())
+    # Resume: rewrite the recovered trials into a new file, then atomically replace the old
+    # one; the new trials are appended to it. A kill at any point loses nothing recorded.
+    tmp = cfg.out.with_name(f".{cfg.out.name}.resume-{os.getpid()}")
+    writer = copy_run(previous, tmp, prepared.info)
+    writer.move_to(cfg.out)
+    return writer
 
 
 def execute(
     run: RunConfig | PreparedRun, on_record: Callable[[TrialRecord], None] | None = None
 ) -> list[TrialRecord]:
-    """Run every planned trial, writing each to the run file as it finishes."""
+    """Run the trials of a prepared run, writing each to the run file as it finishes.
+
+    Returns the records of this session. Raises RunStopped when --max-errors is exceeded and
+    RunInterrupted on Ctrl-C / SIGTERM; the run file is closed validly in both cases."""
     prepared = run if isinstance(run, PreparedRun) else prepare(run)
-    cfg, trials, info = prepared.cfg, prepared.trials, prepared.info
+    cfg, trials = prepared.cfg, prepared.trials
     log_times = {t.key: t.log_time for t in trials}
     records: list[TrialRecord] = []
-    with RunWriter(cfg.out, info, cfg.scenario.source_text, cfg.scenario.manifest()) as writer:
+    errors = 0
+    with _open_writer(prepared) as writer:
 
         def record(rec: TrialRecord) -> None:
+            nonlocal errors
             writer.write(rec, log_times[rec.key])
             records.append(rec)
             if on_record is not None:
                 on_record(rec)
+            errors += rec.status != "ok"
+            if cfg.max_errors is not None and errors > cfg.max_errors:
+                raise RunStopped(
+                    f"stopped after {errors} failed trials (error/timeout) in this session"
+                    f" (--max-errors {cfg.max_errors}); {writer.count} trials are recorded in"
+                    f" {cfg.out}; fix the cause, then rerun with --resume"
+                )
 
-        prepared.executor.run(trials, record)
+        try:
+            if trials:
+                prepared.executor.run(trials, record)
+        except KeyboardInterrupt:
+            raise RunInterrupted(cfg.out, writer.count, prepared.planned) from None
     return records

@@ -20,6 +20,8 @@ Exit codes:
   0  success (gate: passed)
   1  gate failed (significant regression, or required improvement not shown)
   2  bad input or usage (unknown suite, malformed file, runs that cannot be paired)
+  3  run stopped early by --max-errors (the run file is valid; --resume continues it)
+  130 interrupted (Ctrl-C / SIGTERM; the run file is valid; --resume continues it)
 """
 
 _COMMANDS = {

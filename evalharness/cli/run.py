@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import shlex
+import signal
 import sys
 from pathlib import Path
 
@@ -66,6 +67,19 @@ def _split_tasks(value: str | None) -> list[str] | None:
     help="Run file to write (default: runs/<suite>-<policy>-seed<seed>.mcap).",
 )
 @click.option("--force", is_flag=True, help="Replace an existing output file.")
+@click.option(
+    "--resume",
+    is_flag=True,
+    help="Continue an interrupted run file: keep its trials, run only the missing ones. "
+    "Refused if the settings differ.",
+)
+@click.option(
+    "--max-errors",
+    type=int,
+    default=None,
+    metavar="N",
+    help="Stop (exit 3) once more than N trials of this session failed with error/timeout.",
+)
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 def run(
     policy_spec: str,
@@ -80,6 +94,8 @@ def run(
     trial_timeout: float | None,
     out: Path | None,
     force: bool,
+    resume: bool,
+    max_errors: int | None,
     quiet: bool,
 ) -> None:
     """Evaluate a policy on a suite: run every planned trial, record each to an MCAP run file,
@@ -92,7 +108,7 @@ def run(
     from evalharness.errors import EvalHarnessError
     from evalharness.policies.loader import parse_policy_args
     from evalharness.report.summary import render_summary, summarize
-    from evalharness.runner import RunConfig, default_out, execute, prepare
+    from evalharness.runner import RunConfig, RunInterrupted, default_out, execute, prepare
     from evalharness.scenarios import load_scenario
 
     if workers is not None and workers < 1:
@@ -109,13 +125,33 @@ def run(
         workers=workers,
         trial_timeout=trial_timeout,
         force=force,
+        resume=resume,
+        max_errors=max_errors,
         command=shlex.join(["evalharness", *sys.argv[1:]]),
     )
+    if force and resume:
+        raise EvalHarnessError("--force and --resume exclude each other")
     prepared = prepare(cfg)
-    progress = _Progress(scenario.n_trials, disable=quiet)
+    earlier = [
+        (r["key"]["task"], r["status"], r["success"])
+        for r in (prepared.previous.records if prepared.previous else ())
+    ]
+    if prepared.previous is not None:
+        click.echo(
+            f"resuming {cfg.out}: {len(earlier)} trials recovered, {len(prepared.trials)} to run",
+            err=True,
+        )
+    progress = _Progress(prepared.planned, initial=earlier, disable=quiet)
+    previous_handler = signal.signal(signal.SIGTERM, _raise_interrupt)
     try:
         records = execute(prepared, on_record=progress.update)
+    except RunInterrupted as exc:
+        progress.close()
+        command = cfg.command if "--resume" in cfg.command else f"{cfg.command} --resume"
+        click.echo(f"{exc}; resume with:\n  {command}", err=True)
+        raise SystemExit(130) from None
     finally:
+        signal.signal(signal.SIGTERM, previous_handler)
         progress.close()
     click.echo(
         f"{scenario.name}: {policy_spec}"
@@ -124,28 +160,36 @@ def run(
     )
     click.echo(
         render_summary(
-            summarize(((r.key.task, r.status, r.success) for r in records), scenario.task_names)
+            summarize(
+                [*earlier, *((r.key.task, r.status, r.success) for r in records)],
+                scenario.task_names,
+            )
         )
     )
-    click.echo(f"run file: {cfg.out} ({len(records)} trials)")
+    click.echo(f"run file: {cfg.out} ({len(earlier) + len(records)} trials)")
+
+
+def _raise_interrupt(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt
 
 
 class _Progress:
     """done/total, running success rate and ETA on stderr."""
 
-    def __init__(self, total: int, disable: bool) -> None:
+    def __init__(self, total: int, initial: list[tuple[str, str, bool]], disable: bool) -> None:
         from tqdm import tqdm
 
+        self.done = len(initial)
+        self.successes = sum(bool(s) for _, _, s in initial)
         self.bar = tqdm(
             total=total,
+            initial=self.done,
             unit="trial",
             disable=disable,
             file=sys.stderr,
             dynamic_ncols=True,
             smoothing=0.1,
         )
-        self.done = 0
-        self.successes = 0
 
     def update(self, record: object) -> None:
         self.done += 1

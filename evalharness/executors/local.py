@@ -41,7 +41,10 @@ def _env_key(trial: Trial) -> tuple[str, str]:
 
 def worker_main(conn: Connection, spec: WorkerSpec) -> None:
     """Body of a worker process: build once, then run the trials it is sent until None."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C
+    # The parent handles Ctrl-C and SIGTERM (also when sent to the whole process group) and
+    # then kills its workers; a worker must not die first and be recorded as a crash.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
     from evalharness.policies.loader import build_policy
     from evalharness.suites import load_adapter
 

@@ -66,6 +66,7 @@ class Run:
     complete: bool = True
     problem: str | None = None
     records: tuple[dict[str, Any], ...] = ()
+    log_times: tuple[int, ...] = ()
 
     @property
     def label(self) -> str:
@@ -107,6 +108,7 @@ def _read(fh: Any, path: Path, where: str) -> Run:
     attachments: dict[str, bytes] = {}
     trial_channels: set[int] = set()
     records: list[dict[str, Any]] = []
+    log_times: list[int] = []
     seen: set[str] = set()
     complete, problem = False, None
     reader = StreamReader(fh, validate_crcs=True, record_size_limit=64 << 20)
@@ -131,12 +133,13 @@ def _read(fh: Any, path: Path, where: str) -> Run:
                 if issue is not None:
                     problem = f"invalid trial message ({issue}); stopped reading there"
                     break
-                key = _key_string(data)
+                key = trial_key_string(data)
                 if key in seen:
                     problem = f"duplicate trial {key}; stopped reading there"
                     break
                 seen.add(key)
                 records.append(data)
+                log_times.append(record.log_time)
             elif isinstance(record, Footer):
                 complete = True
     except InvalidMagic:
@@ -159,10 +162,12 @@ def _read(fh: Any, path: Path, where: str) -> Run:
         complete=complete and problem is None,
         problem=problem,
         records=tuple(records),
+        log_times=tuple(log_times),
     )
 
 
-def _key_string(data: dict[str, Any]) -> str:
+def trial_key_string(data: dict[str, Any]) -> str:
+    """The key of a decoded trial message: 'suite/task/episode/trial' (+ '#repeat' if > 0)."""
     k = data["key"]
     key = f"{k['suite']}/{k['task']}/{k['episode']}/{k['trial']}"
     repeat = data.get("repeat", 0)
@@ -174,7 +179,7 @@ def trials_frame(records: list[dict[str, Any]]) -> pd.DataFrame:
     rows = []
     for data in records:
         row = {
-            "key": _key_string(data),
+            "key": trial_key_string(data),
             **data["key"],
             "repeat": data.get("repeat", 0),
             "scene_seed": data["scene_seed"],

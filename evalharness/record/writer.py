@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 from pathlib import Path
 from typing import IO, Any
 
@@ -62,13 +63,28 @@ class RunWriter:
         self._fh.flush()
 
     def write(self, record: TrialRecord, log_time: int) -> None:
+        self.write_raw(record.to_json(), log_time)
+
+    def write_raw(self, message: dict[str, Any], log_time: int) -> None:
+        """Write a decoded trial message as is (used to carry recovered trials over)."""
         # not sort_keys: stage flags keep the order of the protocol (approach, grasp, ...)
-        data = json.dumps(record.to_json()).encode()
+        data = json.dumps(message).encode()
         self._writer.add_message(
             self._channel, log_time=log_time, data=data, publish_time=log_time, sequence=self._count
         )
         self._count += 1
         self._fh.flush()
+
+    def sync(self) -> None:
+        """Flush and fsync: what is written so far survives a power loss, not just a kill."""
+        self._fh.flush()
+        os.fsync(self._fh.fileno())
+
+    def move_to(self, path: str | Path) -> None:
+        """Atomically rename the file being written (it stays open; writing continues)."""
+        self.sync()
+        os.replace(self.path, path)
+        self.path = Path(path)
 
     @property
     def count(self) -> int:
@@ -85,3 +101,12 @@ class RunWriter:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def copy_run(run: Any, path: str | Path, info: dict[str, Any] | None = None) -> RunWriter:
+    """Start a new run file holding every recovered trial of `run` (a reader.Run), with
+    `info` (default: the run's own) as metadata. Returns the open writer."""
+    writer = RunWriter(path, info or run.info, run.scenario_text, run.manifest)
+    for message, log_time in zip(run.records, run.log_times, strict=True):
+        writer.write_raw(message, log_time)
+    return writer

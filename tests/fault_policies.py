@@ -1,0 +1,61 @@
+"""Policies that misbehave on purpose, loaded by file path (`tests/fault_policies.py:Name`).
+
+Each wraps the oracle so that every other trial succeeds normally; the fault strikes only the
+trial named by (task, episode, trial)."""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+
+from evalharness.policies.oracle import OraclePolicy
+
+
+class _Faulty(OraclePolicy):
+    def __init__(self, checkpoint=None, task="reach-v3", episode=0, trial=1, noise_std=0.5):
+        super().__init__(checkpoint, noise_std=noise_std)
+        self.target = (task, episode, trial)
+
+    def reset(self, ctx):
+        super().reset(ctx)
+        self.hit = (ctx.task, ctx.episode, ctx.trial) == self.target
+
+
+class Segfault(_Faulty):
+    """Kills its own worker process with SIGSEGV at the start of the target trial."""
+
+    def act(self, obs):
+        if self.hit:
+            os.kill(os.getpid(), signal.SIGSEGV)
+        return super().act(obs)
+
+
+class Hang(_Faulty):
+    """Never returns from act() in the target trial."""
+
+    def act(self, obs):
+        while self.hit:
+            time.sleep(1)
+        return super().act(obs)
+
+
+class Raise(_Faulty):
+    """Raises in act(); with task="*" in every trial."""
+
+    def act(self, obs):
+        if self.hit or self.target[0] == "*":
+            raise RuntimeError("policy exploded on purpose")
+        return super().act(obs)
+
+
+class Slow(OraclePolicy):
+    """The oracle, slowed down so that a test can interrupt a run part-way."""
+
+    def __init__(self, checkpoint=None, delay=0.01, noise_std=0.5):
+        super().__init__(checkpoint, noise_std=noise_std)
+        self.delay = delay
+
+    def act(self, obs):
+        time.sleep(self.delay)
+        return super().act(obs)
