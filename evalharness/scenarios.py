@@ -154,8 +154,7 @@ class Scenario:
 
     @property
     def manifest_digest(self) -> str:
-        blob = json.dumps(self.manifest(), sort_keys=True, separators=(",", ":"), default=str)
-        return "sha256:" + hashlib.sha256(blob.encode()).hexdigest()
+        return manifest_digest(self.manifest())
 
     @property
     def file_digest(self) -> str:
@@ -196,6 +195,12 @@ class Scenario:
             new_seed = seed
             overrides["seed"] = seed
         return replace(self, tasks=tuple(specs), seed=new_seed, overrides=overrides)
+
+
+def manifest_digest(manifest: Mapping[str, Any]) -> str:
+    """SHA-256 of the canonical JSON of a trial manifest (`Scenario.manifest()`)."""
+    blob = json.dumps(manifest, sort_keys=True, separators=(",", ":"), default=str)
+    return "sha256:" + hashlib.sha256(blob.encode()).hexdigest()
 
 
 def _check_int(label: str, value: Any, minimum: int) -> int:

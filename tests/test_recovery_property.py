@@ -3,6 +3,7 @@ reader never returns a wrong trial: only the trials it returns, each exactly as 
 clear EvalHarnessError."""
 
 import json
+import os
 
 import pytest
 from helpers import write_run
@@ -39,8 +40,13 @@ def check(data, truth, tmp_path):
     return run
 
 
+# CI runs a fixed (derandomized) set of examples; EVALHARNESS_FUZZ_RANDOM=1 and a larger
+# EVALHARNESS_FUZZ_EXAMPLES explore further.
 SETTINGS = settings(
-    max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+    max_examples=int(os.environ.get("EVALHARNESS_FUZZ_EXAMPLES", "300")),
+    derandomize=os.environ.get("EVALHARNESS_FUZZ_RANDOM") is None,
+    deadline=None,
+    suppress_health_check=[HealthCheck.function_scoped_fixture],
 )
 
 

@@ -29,6 +29,7 @@ from evalharness.record.schema import (
     TRIAL_TOPIC,
     check_trial,
 )
+from evalharness.scenarios import manifest_digest
 
 BASE_COLUMNS = [
     "key",
@@ -150,20 +151,37 @@ def _read(fh: Any, path: Path, where: str) -> Run:
         problem = f"file is truncated or damaged after {len(records)} trials ({type(exc).__name__})"
     if info is None:
         raise EvalHarnessError(f"{where}: no readable run metadata (not a run file, or damaged)")
-    manifest = {}
-    if MANIFEST_ATTACHMENT in attachments:
-        manifest = json.loads(attachments[MANIFEST_ATTACHMENT])
+    scenario_text, manifest = _checked_attachments(attachments, info, where)
     return Run(
         path=path,
         info=info,
         trials=trials_frame(records),
-        scenario_text=attachments.get(SCENARIO_ATTACHMENT, b"").decode(errors="replace"),
+        scenario_text=scenario_text,
         manifest=manifest,
         complete=complete and problem is None,
         problem=problem,
         records=tuple(records),
         log_times=tuple(log_times),
     )
+
+
+def _checked_attachments(
+    attachments: dict[str, bytes], info: dict[str, Any], where: str
+) -> tuple[str, dict[str, Any]]:
+    """The scenario text and manifest, verified against the digests in the run info (which is
+    itself digest-checked): a damaged attachment is refused, never trusted."""
+    try:
+        text = attachments[SCENARIO_ATTACHMENT].decode("utf-8")
+        manifest = json.loads(attachments[MANIFEST_ATTACHMENT])
+        ok = (
+            "sha256:" + hashlib.sha256(text.encode()).hexdigest() == info["suite"]["file_digest"]
+            and manifest_digest(manifest) == info["suite"]["manifest_digest"]
+        )
+    except (KeyError, ValueError, TypeError):
+        ok = False
+    if not ok:
+        raise EvalHarnessError(f"{where}: scenario or manifest attachment missing or damaged")
+    return text, manifest
 
 
 def trial_key_string(data: dict[str, Any]) -> str:
