@@ -9,7 +9,7 @@ TEST_PLUGIN = "tests/plugins/evalharness-testplugin"
 @nox.session
 def tests(session: nox.Session) -> None:
     """The test suite on real simulators (what CI runs)."""
-    session.install("-e", ".[metaworld,test]", "-e", TEST_PLUGIN)
+    session.install("-e", ".[metaworld,robosuite,test]", "-e", TEST_PLUGIN)
     session.run("python", "-m", "pytest", "-q", *session.posargs)
 
 

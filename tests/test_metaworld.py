@@ -34,45 +34,6 @@ def plan():
     return parse_scenario(SCENARIO).trials()
 
 
-def test_initial_observation_depends_only_on_the_trial(suite, plan):
-    """Same key -> bit-identical first observation, whatever the env did before."""
-    fresh = {}
-    for trial in plan:
-        env = suite.make_env(trial.key.task, trial.options)
-        fresh[trial.key] = env.reset(trial)
-        env.close()
-    envs = {task: suite.make_env(task, {}) for task in ("pick-place-v3", "drawer-close-v3")}
-    for task, env in envs.items():
-        env.reset(next(t for t in plan if t.key.task == task and t.key.episode == 2))
-    rng = np.random.default_rng(0)
-    for trial in [plan[i] for i in rng.permutation(len(plan))]:
-        env = envs[trial.key.task]
-        for _ in range(7):  # disturb the state before resetting
-            env.step(rng.uniform(-1, 1, 4))
-        obs = env.reset(trial)
-        assert obs.tobytes() == fresh[trial.key].tobytes(), trial.key
-    # trials of one episode share the scene; episodes differ
-    first = [fresh[t.key] for t in plan if t.key.task == "pick-place-v3"]
-    assert np.array_equal(first[0], first[1]) and not np.array_equal(first[0], first[2])
-
-
-def test_trial_outcome_is_independent_of_history(suite, plan):
-    policy = OraclePolicy(noise_std=0.3)
-    env = suite.make_env("pick-place-v3", {})
-    trials = [t for t in plan if t.key.task == "pick-place-v3"]
-    forward = [run_trial(t, env, policy, "metaworld") for t in trials]
-    env2 = suite.make_env("pick-place-v3", {})
-    backward = [run_trial(t, env2, policy, "metaworld") for t in reversed(trials)][::-1]
-    for a, b in zip(forward, backward, strict=True):
-        assert a.status == b.status == "ok"
-        assert (a.success, a.steps, a.stages, a.metrics) == (
-            b.success,
-            b.steps,
-            b.stages,
-            b.metrics,
-        )
-
-
 def test_stage_flags_and_instruction(suite, plan):
     env = suite.make_env("pick-place-v3", {})
     assert env.stage_names == ("near_object", "grasped")

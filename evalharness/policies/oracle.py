@@ -1,6 +1,8 @@
 """`plugin:oracle`: the benchmarks' scripted expert policies, with optional action noise.
 
-For Meta-World it wraps the expert of each task (``metaworld.policies.ENV_POLICY_MAP``).
+For Meta-World it wraps the expert of each task (``metaworld.policies.ENV_POLICY_MAP``); for
+robosuite it uses the state machines of `scripted_robosuite` (Lift, Stack, PickPlaceCan,
+NutAssemblySquare; Door has none, its trials are recorded as errors saying so).
 ``noise_std`` adds i.i.d. Gaussian noise N(0, noise_std^2) to every action component, drawn from
 the trial's noise stream ``ctx.noise``, then clips to the action bounds: at 0 the oracle is the
 deterministic expert, and its success falls as the noise grows. Same trial, same noise_std ->
@@ -26,7 +28,16 @@ def _metaworld_expert(task: str) -> Any:
     return ENV_POLICY_MAP[task]()  # type: ignore[abstract]
 
 
-_EXPERTS = {"metaworld": _metaworld_expert}
+def _robosuite_expert(task: str) -> Any:
+    from evalharness.policies.scripted_robosuite import robosuite_expert
+
+    try:
+        return robosuite_expert(task)
+    except KeyError:
+        raise EvalHarnessError(f"oracle: no scripted expert for robosuite task {task!r}") from None
+
+
+_EXPERTS = {"metaworld": _metaworld_expert, "robosuite": _robosuite_expert}
 
 
 def _quiet_metaworld() -> None:

@@ -86,6 +86,22 @@ ADAPTERS: dict[str, AdapterInfo] = {
         "Meta-World v3 (Sawyer, MuJoCo)",
         "metaworld",
     ),
+    "robosuite": AdapterInfo(
+        "robosuite",
+        "evalharness.suites.robosuite:RobosuiteSuite",
+        "pip install 'evalharness[robosuite]'",
+        "robosuite 1.5 (Panda; Lift, Stack, PickPlaceCan, NutAssemblySquare, Door)",
+        "robosuite",
+    ),
+    "robocasa": AdapterInfo(
+        "robocasa",
+        "evalharness.suites.robocasa:RoboCasaSuite",
+        "robocasa is not on PyPI: git clone https://github.com/robocasa/robocasa && "
+        "pip install -e robocasa && "
+        "python robocasa/robocasa/scripts/download_kitchen_assets.py",
+        "RoboCasa kitchens on robosuite (needs ~10 GB of assets)",
+        "robocasa",
+    ),
 }
 
 
