@@ -67,11 +67,9 @@ def test_outcomes_do_not_depend_on_worker_count_or_history(adapter):
     spec = WorkerSpec(adapter, "plugin:oracle", None, {"noise_std": 0.6})
     runs = []
     for workers, order in ((1, trials), (2, trials[::-1])):
-        got = {}
-        LocalExecutor(spec, workers=workers).run(
-            order, lambda r: got.__setitem__(r.key, (r.status, r.success, r.steps, r.stages))
-        )
-        runs.append(got)
+        records = []
+        LocalExecutor(spec, workers=workers).run(order, records.append)
+        runs.append({r.key: (r.status, r.success, r.steps, r.stages) for r in records})
     assert runs[0] == runs[1]
     assert all(status == "ok" for status, *_ in runs[0].values())
     # and in-process, each trial alone on a fresh env

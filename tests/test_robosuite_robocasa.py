@@ -97,9 +97,9 @@ def test_robocasa_scenario_encodes_the_study_protocol():
 
 
 def test_robocasa_task_names_resolve_across_versions():
-    v1_registry = list(robocasa.V1_NAMES.values()) + ["Lift"]
+    v1_registry = [*list(robocasa.V1_NAMES.values()), "Lift"]
     assert robocasa.resolve_task("PnPCounterToCab", v1_registry) == "PickPlaceCounterToCabinet"
-    v0_registry = list(robocasa.V1_NAMES) + ["Lift"]
+    v0_registry = [*list(robocasa.V1_NAMES), "Lift"]
     assert robocasa.resolve_task("PickPlaceSinkToCounter", v0_registry) == "PnPSinkToCounter"
     assert robocasa.resolve_task("PnPSinkToCounter", v0_registry) == "PnPSinkToCounter"
     with pytest.raises(EvalHarnessError, match="not registered"):
