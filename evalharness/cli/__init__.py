@@ -29,6 +29,7 @@ _COMMANDS = {
     "compare": ("evalharness.cli.compare:compare", "Compare runs trial by trial (McNemar)."),
     "gate": ("evalharness.cli.gate:gate", "Fail a build on a significant regression."),
     "inspect": ("evalharness.cli.inspect:inspect_cmd", "Show what a run file holds."),
+    "train": ("evalharness.cli.train:train", "Train a reference learned policy (needs torch)."),
     "suites": ("evalharness.cli.listing:suites", "List built-in suites and adapters."),
     "policies": ("evalharness.cli.listing:policies", "List installed policy plugins."),
 }
