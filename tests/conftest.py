@@ -27,3 +27,24 @@ def run_cli(
 @pytest.fixture
 def cli():
     return run_cli
+
+
+@pytest.fixture(scope="session")
+def tiny_checkpoints(tmp_path_factory):
+    """Small reference policies trained for 2 epochs on reach-v3 (seconds, not minutes)."""
+    from evalharness.policies.learned.train import TrainConfig, train
+
+    out = tmp_path_factory.mktemp("ckpts")
+    saved = {}
+    for variant in ("early_fusion", "late_fusion", "baseline"):
+        cfg = TrainConfig(
+            variant=variant,
+            tasks=("reach-v3",),
+            out_dir=str(out),
+            epochs=(1, 2),
+            demos_per_task=3,
+            demo_horizon=60,
+            model={"d_model": 32, "layers": 1},
+        )
+        saved[variant] = train(cfg, log=lambda line: None)
+    return out, saved

@@ -47,21 +47,8 @@ def test_visual_tokens_lack_depth_geometric_tokens_have_it():
 
 
 @pytest.fixture(scope="module")
-def checkpoints(tmp_path_factory):
-    out = tmp_path_factory.mktemp("ckpts")
-    saved = {}
-    for variant in ("early_fusion", "late_fusion", "baseline"):
-        cfg = TrainConfig(
-            variant=variant,
-            tasks=("reach-v3",),
-            out_dir=str(out),
-            epochs=(1, 2),
-            demos_per_task=3,
-            demo_horizon=60,
-            model={"d_model": 32, "layers": 1},
-        )
-        saved[variant] = train(cfg, log=lambda line: None)
-    return out, saved
+def checkpoints(tiny_checkpoints):
+    return tiny_checkpoints
 
 
 def test_checkpoint_layout_and_config(checkpoints):

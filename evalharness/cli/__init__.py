@@ -29,6 +29,8 @@ _COMMANDS = {
     "compare": ("evalharness.cli.compare:compare", "Compare runs trial by trial (McNemar)."),
     "gate": ("evalharness.cli.gate:gate", "Fail a build on a significant regression."),
     "inspect": ("evalharness.cli.inspect:inspect_cmd", "Show what a run file holds."),
+    "sweep": ("evalharness.cli.studies:sweep", "Scan checkpoints; confirm the best on new seeds."),
+    "variance": ("evalharness.cli.studies:variance", "Spread of success over repeated runs."),
     "train": ("evalharness.cli.train:train", "Train a reference learned policy (needs torch)."),
     "suites": ("evalharness.cli.listing:suites", "List built-in suites and adapters."),
     "policies": ("evalharness.cli.listing:policies", "List installed policy plugins."),

@@ -1,0 +1,112 @@
+"""Checkpoint sweeps and variance studies."""
+
+import json
+
+import numpy as np
+import pytest
+
+from evalharness.record.reader import read_run
+from evalharness.sweep import select_best
+from evalharness.variance import VarianceRow
+
+
+def test_winners_curse_guard_in_a_seeded_simulation():
+    """15 equally good checkpoints (p = 0.5), 40 trials each: the best-of-15 estimate is
+    biased upwards (PROTOCOL: about +0.14); re-evaluating the selected one on fresh trials is
+    not."""
+    rng = np.random.default_rng(7)
+    sims, k, n, p = 2000, 15, 40, 0.5
+    sweep_gap, confirm_gap = [], []
+    for _ in range(sims):
+        rates = rng.binomial(n, p, size=k) / n
+        best = select_best(rates)
+        sweep_gap.append(rates[best] - p)
+        confirm_gap.append(rng.binomial(n, p) / n - p)  # the selected checkpoint, new seeds
+    assert 0.10 < np.mean(sweep_gap) < 0.18
+    assert abs(np.mean(confirm_gap)) < 0.01
+    assert select_best([0.2, 0.7, 0.7, 0.1]) == 1  # ties: the earliest
+
+
+def test_sweep_end_to_end(tiny_checkpoints, tmp_path, cli):
+    out_dir, _ = tiny_checkpoints
+    template = str(out_dir / "early_fusion" / "epoch_{epoch}.pt")
+    args = [
+        "sweep",
+        "--policy",
+        "plugin:early_fusion",
+        "--checkpoints",
+        template,
+        "--suite",
+        "metaworld-mt10",
+        "--tasks",
+        "reach-v3",
+        "--episodes",
+        "2",
+        "--trials",
+        "1",
+        "--out-dir",
+        str(tmp_path / "sweep"),
+    ]
+    missing = cli(*args[:-2], "--epochs", "1,2,7", "--out-dir", str(tmp_path / "none"))
+    assert missing.returncode == 2 and "epoch_7.pt" in missing.stderr
+    assert not (tmp_path / "none").exists()
+    proc = cli(*args, "--epochs", "1,2")
+    assert proc.returncode == 0, proc.stderr
+    report = json.loads((tmp_path / "sweep" / "sweep.json").read_text())
+    assert [e["epoch"] for e in report["epochs"]] == [1, 2]
+    assert report["best_epoch"] in (1, 2) and report["confirmation"]["seed"] == 42 + 1000
+    confirm = read_run(report["confirmation"]["run_file"])
+    assert confirm.info["seed"] == 1042 and confirm.info["policy"]["checkpoint"].endswith(
+        f"epoch_{report['best_epoch']}.pt"
+    )
+    assert (tmp_path / "sweep" / "sweep.png").stat().st_size > 1000
+    assert "Confirmation on seed 1042" in (tmp_path / "sweep" / "sweep.md").read_text()
+    again = cli(*args, "--epochs", "1,2")  # re-running resumes: nothing left to run
+    assert again.returncode == 0 and again.stderr.count(": 0 of 2 trials to run") == 3
+
+
+def _variance(cli, tmp_path, name, *extra):
+    out = tmp_path / name
+    proc = cli(
+        "variance",
+        "--policy",
+        "plugin:oracle",
+        "--policy-arg",
+        "noise_std=1.5",
+        "--suite",
+        "metaworld-mt10",
+        "--tasks",
+        "pick-place-v3",
+        "--episodes",
+        "2",
+        "--trials-per-episode",
+        "1,3",
+        "--repeats",
+        "3",
+        "--out-dir",
+        str(out),
+        *extra,
+    )
+    assert proc.returncode == 0, proc.stderr
+    return json.loads((out / "variance.json").read_text()), out
+
+
+def test_variance_fixed_noise_is_exactly_zero_and_varied_noise_is_not(tmp_path, cli):
+    varied, out = _variance(cli, tmp_path, "varied")
+    fixed, _ = _variance(cli, tmp_path, "fixed", "--fixed-noise")
+    assert all(row["std"] == 0.0 for row in fixed["rows"])
+    assert any(row["std"] > 0 for row in varied["rows"])
+    assert varied["ddof"] == 1 and (out / "variance.png").exists()
+    # repeats share scenes, not noise
+    a, b = read_run(out / "tpe3_repeat0.mcap").trials, read_run(out / "tpe3_repeat1.mcap").trials
+    assert list(a["scene_seed"]) == list(b["scene_seed"])
+    assert not set(a["noise_seed"]) & set(b["noise_seed"])
+    for row in varied["rows"]:
+        assert row["std"] == np.std(row["rates"], ddof=1)
+        assert row["binomial_std"] == np.sqrt(row["mean"] * (1 - row["mean"]) / row["trials"])
+
+
+def test_variance_row_statistics():
+    row = VarianceRow(10, 40, (0.5, 0.6, 0.4))
+    assert row.mean == pytest.approx(0.5) and row.std == pytest.approx(0.1)
+    assert row.binomial_std == pytest.approx(np.sqrt(0.25 / 40))
