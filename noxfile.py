@@ -9,7 +9,9 @@ TEST_PLUGIN = "tests/plugins/evalharness-testplugin"
 @nox.session
 def tests(session: nox.Session) -> None:
     """The test suite on real simulators (what CI runs)."""
-    session.install("torch==2.13.0", "-e", ".[metaworld,robosuite,learned,plot,test]", "-e", TEST_PLUGIN)
+    session.install(
+        "torch==2.13.0", "-e", ".[metaworld,robosuite,learned,plot,test]", "-e", TEST_PLUGIN
+    )
     session.run("python", "-m", "pytest", "-q", *session.posargs)
 
 
