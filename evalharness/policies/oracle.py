@@ -40,7 +40,7 @@ def _robosuite_expert(task: str) -> Any:
 _EXPERTS = {"metaworld": _metaworld_expert, "robosuite": _robosuite_expert}
 
 
-def _quiet_metaworld() -> None:
+def quiet_metaworld_warnings() -> None:
     # Meta-World's experts warn on every step that their gains are high; one targeted filter
     # (not a catch_warnings per step, which resets the warnings cache and costs ~3% speed).
     warnings.filterwarnings(
@@ -55,7 +55,7 @@ class OraclePolicy:
         if not isinstance(noise_std, int | float) or noise_std < 0:
             raise EvalHarnessError(f"oracle: noise_std must be a number >= 0, got {noise_std!r}")
         self.noise_std = float(noise_std)
-        _quiet_metaworld()
+        quiet_metaworld_warnings()
         self._experts: dict[tuple[str, str], Any] = {}
         self._expert: Any = None
         self._ctx: TrialContext | None = None

@@ -53,10 +53,10 @@ def collect_demos(
     from metaworld.policies import ENV_POLICY_MAP
 
     from evalharness.policies.learned.tokens import geometric_tokens, visual_tokens
-    from evalharness.policies.oracle import _quiet_metaworld
+    from evalharness.policies.oracle import quiet_metaworld_warnings
     from evalharness.suites.metaworld import MetaWorldTaskEnv
 
-    _quiet_metaworld()
+    quiet_metaworld_warnings()
     text = (
         f'name = "train"\nadapter = "metaworld"\nseed = {seed}\nepisodes = {n}\ntrials = 1\n'
         f"horizon = {horizon}\n" + "".join(f'[[tasks]]\nname = "{t}"\n' for t in tasks)
