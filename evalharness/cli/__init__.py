@@ -29,6 +29,7 @@ _COMMANDS = {
     "compare": ("evalharness.cli.compare:compare", "Compare runs trial by trial (McNemar)."),
     "gate": ("evalharness.cli.gate:gate", "Fail a build on a significant regression."),
     "inspect": ("evalharness.cli.inspect:inspect_cmd", "Show what a run file holds."),
+    "plan": ("evalharness.cli.plan:plan", "Pairs needed to detect a difference (power)."),
     "sweep": ("evalharness.cli.studies:sweep", "Scan checkpoints; confirm the best on new seeds."),
     "variance": ("evalharness.cli.studies:variance", "Spread of success over repeated runs."),
     "train": ("evalharness.cli.train:train", "Train a reference learned policy (needs torch)."),

@@ -1,0 +1,113 @@
+"""Planning paired comparisons: how many pairs to detect a difference with McNemar's test.
+
+Parameters: p10 = P(only A succeeds), p01 = P(only B succeeds); delta = p10 - p01 is the
+difference in success rates, psi = p10 + p01 the discordance probability.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from statistics import NormalDist
+
+import numpy as np
+from scipy import stats
+
+from evalharness.stats.mcnemar import DEFAULT_THRESHOLD, METHODS
+
+
+def _check(p10: float, p01: float) -> tuple[float, float]:
+    if p10 < 0 or p01 < 0 or p10 + p01 > 1:
+        raise ValueError(f"need p10, p01 >= 0 and p10 + p01 <= 1, got {p10}, {p01}")
+    delta, psi = p10 - p01, p10 + p01
+    if delta == 0:
+        raise ValueError("p10 == p01: there is no difference to detect")
+    return delta, psi
+
+
+def connor_pairs(p10: float, p01: float, alpha: float = 0.05, power: float = 0.8) -> float:
+    """Connor (1987): n = (z_{a/2} sqrt(psi) + z_b sqrt(psi - delta^2))^2 / delta^2 pairs
+    (not rounded; round up for a plan)."""
+    delta, psi = _check(p10, p01)
+    z_a = NormalDist().inv_cdf(1 - alpha / 2)
+    z_b = NormalDist().inv_cdf(power)
+    return (z_a * math.sqrt(psi) + z_b * math.sqrt(psi - delta**2)) ** 2 / delta**2
+
+
+def _p_values(d: int, method: str, threshold: int) -> np.ndarray:
+    """Two-sided McNemar p values for every b in 0..d with b + c = d (vectorised)."""
+    b = np.arange(d + 1)
+    c = d - b
+    if d == 0:
+        return np.ones(1)
+    used = method
+    if method == "auto":
+        used = "exact" if d < threshold else "yates"
+    if used in ("exact", "midp"):
+        exact = np.minimum(1.0, 2 * stats.binom.cdf(np.minimum(b, c), d, 0.5))
+        if used == "exact":
+            return exact
+        point = stats.binom.pmf(b, d, 0.5)
+        return np.where(b == c, 1 - point / 2, exact - point)
+    x2 = np.maximum(np.abs(b - c) - 1, 0) ** 2 / d if used == "yates" else (b - c) ** 2 / d
+    return stats.chi2.sf(x2, 1)
+
+
+def exact_power(
+    n: int,
+    p10: float,
+    p01: float,
+    alpha: float = 0.05,
+    method: str = "auto",
+    threshold: int = DEFAULT_THRESHOLD,
+) -> float:
+    """Power of the two-sided McNemar test (the method's own rejection region) with n pairs,
+    by enumeration: D ~ Bin(n, psi) discordant pairs, b | D ~ Bin(D, p10 / psi)."""
+    if method not in METHODS:
+        raise ValueError(f"unknown method {method!r}")
+    _, psi = _check(p10, p01)
+    share = p10 / psi
+    p_d = stats.binom.pmf(np.arange(n + 1), n, psi)
+    total = 0.0
+    for d in range(n + 1):
+        if p_d[d] < 1e-15:
+            continue
+        reject = _p_values(d, method, threshold) < alpha
+        total += p_d[d] * float(np.sum(stats.binom.pmf(np.arange(d + 1), d, share)[reject]))
+    return total
+
+
+@dataclass(frozen=True)
+class Plan:
+    """A sample-size plan: Connor's normal approximation and the exact check."""
+
+    p10: float
+    p01: float
+    alpha: float
+    power: float
+    connor: float  # Connor's n (unrounded)
+    pairs: int  # smallest n >= 1 whose exact power reaches `power`
+    exact_power: float  # exact power at `pairs`
+    method: str
+
+
+def plan(
+    p10: float,
+    p01: float,
+    alpha: float = 0.05,
+    power: float = 0.8,
+    method: str = "auto",
+    threshold: int = DEFAULT_THRESHOLD,
+    max_pairs: int = 20_000,
+) -> Plan:
+    """Pairs needed: Connor's formula, then the smallest n whose exact power (of `method`)
+    reaches the target, searched upward from 0.8 x Connor's n (exact power is not monotone in
+    n for discrete tests, so this is the first n in that search that reaches it)."""
+    n0 = connor_pairs(p10, p01, alpha, power)
+    n = max(1, int(0.8 * n0))
+    while n <= max_pairs:
+        pw = exact_power(n, p10, p01, alpha, method, threshold)
+        if pw >= power:
+            return Plan(p10, p01, alpha, power, n0, n, pw, method)
+        n += 1
+    raise ValueError(f"no n <= {max_pairs} reaches power {power}")
