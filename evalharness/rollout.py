@@ -85,7 +85,11 @@ def make_context(trial: Trial, env: TaskEnv, adapter: str) -> TrialContext:
 
 def _actions(raw: Any, action_dim: int) -> np.ndarray:
     """Normalise a policy output to a chunk of shape (H, action_dim)."""
-    chunk = np.asarray(raw, dtype=np.float64)
+    chunk = (
+        raw
+        if type(raw) is np.ndarray and raw.dtype == np.float64
+        else np.asarray(raw, dtype=np.float64)
+    )
     if chunk.ndim == 1:
         chunk = chunk[None, :]
     if chunk.ndim != 2 or chunk.shape[1] != action_dim or chunk.shape[0] == 0:

@@ -17,6 +17,7 @@ from typing import Any
 from evalharness import SCHEMA_VERSION, __version__
 from evalharness.errors import EvalHarnessError
 from evalharness.executors.local import LocalExecutor, WorkerSpec
+from evalharness.policies.loader import policy_modules
 from evalharness.record.reader import Run, read_run
 from evalharness.record.writer import RunWriter, copy_run
 from evalharness.rollout import TrialRecord
@@ -200,7 +201,10 @@ def prepare(cfg: RunConfig) -> PreparedRun:
     trials = cfg.scenario.trials(cfg.repeat)
     spec = WorkerSpec(cfg.scenario.adapter, cfg.policy, cfg.checkpoint, dict(cfg.policy_args))
     executor = LocalExecutor(
-        spec, cfg.workers, cfg.trial_timeout, preload=adapter_modules(cfg.scenario.adapter)
+        spec,
+        cfg.workers,
+        cfg.trial_timeout,
+        preload=[*adapter_modules(cfg.scenario.adapter), *policy_modules(cfg.policy)],
     )
     executor.start(len(trials))  # workers start up while the inputs are validated here
     try:

@@ -131,6 +131,18 @@ def resolve_policy(spec: str) -> PolicyFactory:
     return factory
 
 
+def policy_modules(spec: str) -> list[str]:
+    """The built-in module a policy spec names, for preloading into the worker forkserver.
+    Only evalharness's own modules qualify: the forkserver survives an ImportError in a preload
+    but not other exceptions, and a third-party plugin may raise anything at import (it is then
+    imported by each worker, where a failure is reported properly). Never imports anything."""
+    if not spec.startswith("plugin:"):
+        return []
+    ep = _entry_points().get(spec.removeprefix("plugin:"))
+    module = ep.value.partition(":")[0] if ep is not None else ""
+    return [module] if module.startswith("evalharness.") else []
+
+
 def parse_policy_args(pairs: tuple[str, ...] | list[str]) -> dict[str, Any]:
     """Parse ``key=value`` strings; values are typed as TOML scalars (1, 0.5, true, "x", [1,2])
     and fall back to plain strings."""
