@@ -88,6 +88,9 @@ def test_compare_formats(runs, cli, tmp_path):
     better_row = next(line for line in tex.splitlines() if line.startswith("better"))
     assert r"\textbf{100.0}" in better_row and r"\scriptsize" in better_row
     assert r"\underline" in next(line for line in tex.splitlines() if line.startswith("base"))
+    html = cli("compare", str(runs["base"]), str(runs["worse"]), "--format", "html")
+    assert html.returncode == 0 and html.stdout.count("<table>") == 2  # results + stages
+    assert "<td>Average</td>" in html.stdout
     csv = cli("compare", str(runs["base"]), str(runs["worse"]), "--format", "csv")
     frame = pd.read_csv(pd.io.common.StringIO(csv.stdout))
     assert list(frame["task"]) == ["reach-v3", "push-v3", "Average"]

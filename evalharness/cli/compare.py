@@ -17,7 +17,7 @@ from evalharness.cli.options import pairing_options
 @click.option(
     "--format",
     "fmt",
-    type=click.Choice(["table", "md", "latex", "csv", "json"]),
+    type=click.Choice(["table", "md", "latex", "csv", "json", "html"]),
     default="table",
     show_default=True,
 )

@@ -13,7 +13,7 @@ from evalharness.compare import CompareReport, Comparison, StageRow, TableResult
 from evalharness.record.reader import Run
 from evalharness.report.tables import pct, render
 
-FORMATS = ("table", "md", "latex", "csv", "json")
+FORMATS = ("table", "md", "latex", "csv", "json", "html")
 
 
 def _p(p: float) -> str:
@@ -57,7 +57,8 @@ _HEADERS = [
     "p",
     "method",
     "p_holm",
-    "p_clust",
+    "p_obu",
+    "p_flip",
 ]
 
 
@@ -77,6 +78,7 @@ def _row(t: TableResult, star: float) -> list[str]:
         t.mcnemar.method,
         _p(t.p_holm),
         _p(t.p_clustered),
+        _p(next((r.p_value for r in t.clustered if r.method == "sign-flip"), float("nan"))),
     ]
 
 
@@ -92,12 +94,13 @@ def render_text(report: CompareReport) -> str:
     for run, c in zip(report.others, report.comparisons, strict=True):
         out += ["", f"other:    {_describe_run(run)}", *(f"  {n}" for n in _notes(c)), ""]
         rows = [_row(t, report.alpha) for t in [*c.tasks, c.pooled]]
-        out.append(render(_HEADERS, rows, align="lrrrrrrrrrlrr"))
+        out.append(render(_HEADERS, rows, align="lrrrrrrrrrlrrr"))
     out.append("")
     out.append(
         f"* p < {report.alpha}. a: both succeed, b: only baseline, c: only other, d: both "
-        "fail. p: McNemar (method per row); p_holm: Holm across tasks; p_clust: "
-        "Obuchowski clustered test over episodes. diff: other - baseline, Tango interval."
+        "fail. p: McNemar (method per row); p_holm: Holm across tasks; clustered tests over"
+        " episodes: p_obu Obuchowski (chi-square; optimistic with few episodes), p_flip"
+        " cluster sign-flip permutation. diff: other - baseline, Tango interval."
     )
     if report.stages:
         headers, body = _stage_table(report.stages)
@@ -129,6 +132,39 @@ def render_markdown(report: CompareReport) -> str:
             _md_table(headers, body),
         ]
     return "\n".join(out) + "\n"
+
+
+def _html_table(headers: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
+    from html import escape
+
+    head = "".join(f"<th>{escape(h)}</th>" for h in headers)
+    body = "".join("<tr>" + "".join(f"<td>{escape(c)}</td>" for c in row) + "</tr>" for row in rows)
+    return f"<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
+
+
+def render_html(report: CompareReport) -> str:
+    """A standalone HTML page with the same tables as the Markdown report."""
+    from html import escape
+
+    parts = [
+        "<!doctype html><html><head><meta charset='utf-8'><title>evalharness compare"
+        "</title><style>body{font-family:sans-serif}table{border-collapse:collapse;"
+        "margin:1em 0}td,th{border:1px solid #ccc;padding:2px 6px;text-align:right}"
+        "td:first-child,th:first-child{text-align:left}</style></head><body>",
+        f"<p><b>Baseline:</b> {escape(_describe_run(report.baseline))}</p>",
+    ]
+    for run, c in zip(report.others, report.comparisons, strict=True):
+        parts.append(
+            f"<h3>{escape(_describe_run(run))}</h3><ul>"
+            + "".join(f"<li>{escape(n)}</li>" for n in _notes(c))
+            + "</ul>"
+        )
+        parts.append(_html_table(_HEADERS, [_row(t, report.alpha) for t in [*c.tasks, c.pooled]]))
+    if report.stages:
+        headers, body = _stage_table(report.stages)
+        parts.append("<p><b>Stages</b> (each conditional on the previous one)</p>")
+        parts.append(_html_table(headers, body))
+    return "\n".join([*parts, "</body></html>", ""])
 
 
 def _latex_escape(text: str) -> str:
@@ -298,6 +334,8 @@ def render_report(report: CompareReport, fmt: str) -> str:
         return render_latex(report)
     if fmt == "csv":
         return render_csv(report)
+    if fmt == "html":
+        return render_html(report)
     if fmt == "json":
         return json.dumps(report_json(report), indent=2) + "\n"
     raise ValueError(f"unknown format {fmt!r}")
