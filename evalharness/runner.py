@@ -21,7 +21,7 @@ from evalharness.policies.loader import policy_modules
 from evalharness.record.reader import Run, read_run
 from evalharness.record.writer import RunWriter, copy_run
 from evalharness.rollout import TrialRecord
-from evalharness.scenarios import Scenario, Trial
+from evalharness.scenarios import Scenario, Trial, key_string
 from evalharness.suites import Suite, adapter_modules, check_tasks, load_adapter, package_version
 
 
@@ -221,7 +221,7 @@ def prepare(cfg: RunConfig) -> PreparedRun:
     todo = trials
     if previous is not None:
         done = set(previous.trials["key"]) if len(previous.trials) else set()
-        todo = [t for t in trials if _key(t) not in done]
+        todo = [t for t in trials if key_string(t.key, t.repeat) not in done]
         resumes = [
             *previous.info.get("resumes", []),
             {
@@ -235,10 +235,6 @@ def prepare(cfg: RunConfig) -> PreparedRun:
     if not todo:
         executor.shutdown()
     return PreparedRun(cfg, todo, info, executor, len(trials), previous)
-
-
-def _key(trial: Trial) -> str:
-    return str(trial.key) + (f"#{trial.repeat}" if trial.repeat else "")
 
 
 def _open_writer(prepared: PreparedRun) -> RunWriter:

@@ -61,6 +61,11 @@ class TrialKey:
         return f"{self.suite}/{self.task}/{self.episode}/{self.trial}"
 
 
+def key_string(key: TrialKey, repeat: int = 0) -> str:
+    """The key used in run files and pairing: 'suite/task/episode/trial' (+ '#repeat' if > 0)."""
+    return str(key) if not repeat else f"{key}#{repeat}"
+
+
 @dataclass(frozen=True, slots=True)
 class Trial:
     """One planned trial: its key, seeds and settings. Everything a worker needs to run it."""

@@ -29,7 +29,7 @@ from evalharness.record.schema import (
     TRIAL_TOPIC,
     check_trial,
 )
-from evalharness.scenarios import manifest_digest
+from evalharness.scenarios import TrialKey, key_string, manifest_digest
 
 BASE_COLUMNS = [
     "key",
@@ -185,11 +185,11 @@ def _checked_attachments(
 
 
 def trial_key_string(data: dict[str, Any]) -> str:
-    """The key of a decoded trial message: 'suite/task/episode/trial' (+ '#repeat' if > 0)."""
+    """The key of a decoded trial message (see scenarios.key_string)."""
     k = data["key"]
-    key = f"{k['suite']}/{k['task']}/{k['episode']}/{k['trial']}"
-    repeat = data.get("repeat", 0)
-    return key if not repeat else f"{key}#{repeat}"
+    return key_string(
+        TrialKey(k["suite"], k["task"], k["episode"], k["trial"]), data.get("repeat", 0)
+    )
 
 
 def trials_frame(records: list[dict[str, Any]]) -> pd.DataFrame:
