@@ -37,7 +37,7 @@ def test_oracle_solves_lift_stack_and_pickplacecan(tmp_path, cli):
     assert read_run(out).info["versions"]["robosuite"] == "1.5.2"
 
 
-def test_oracle_has_no_door_expert_and_says_so(tmp_path, cli):
+def test_oracle_opens_the_door(tmp_path, cli):
     out = tmp_path / "door.mcap"
     proc = cli(
         "run",
@@ -48,18 +48,17 @@ def test_oracle_has_no_door_expert_and_says_so(tmp_path, cli):
         "--tasks",
         "Door",
         "--episodes",
-        "1",
+        "2",
         "--trials",
         "1",
         "--out",
         str(out),
         "--quiet",
     )
-    assert proc.returncode == 0
-    row = read_run(out).trials.iloc[0]
-    assert (
-        row["status"] == "error" and "no scripted expert for robosuite task 'Door'" in row["error"]
-    )
+    assert proc.returncode == 0, proc.stderr
+    frame = read_run(out).trials
+    assert (frame["status"] == "ok").all() and frame["success"].any()
+    assert frame.loc[frame["success"], "stage.approach"].all()
 
 
 def test_robocasa_without_robocasa_is_one_clear_line(cli, tmp_path):

@@ -2,7 +2,7 @@
 
 For Meta-World it wraps the expert of each task (``metaworld.policies.ENV_POLICY_MAP``); for
 robosuite it uses the state machines of `scripted_robosuite` (Lift, Stack, PickPlaceCan,
-NutAssemblySquare; Door has none, its trials are recorded as errors saying so).
+NutAssemblySquare, Door).
 ``noise_std`` adds i.i.d. Gaussian noise N(0, noise_std^2) to every action component, drawn from
 the trial's noise stream ``ctx.noise``, then clips to the action bounds: at 0 the oracle is the
 deterministic expert, and its success falls as the noise grows. Same trial, same noise_std ->

@@ -9,6 +9,7 @@ release. Deterministic given the observations.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -90,14 +91,63 @@ class PickPlaceExpert:
         self.timer = 0
 
 
-def robosuite_expert(task: str) -> PickPlaceExpert:
+class DoorExpert:
+    """Above the handle, down onto it, close, push the lever down (unlatch), then pull the
+    handle along its arc around the hinge (vertical axis through ``hinge_pos``)."""
+
+    def __init__(self, step_angle: float = 0.15) -> None:
+        self.step_angle = step_angle
+        self.reset()
+
+    def reset(self) -> None:
+        self.phase = 0
+        self.timer = 0
+
+    def get_action(self, obs: dict[str, Any]) -> np.ndarray:
+        eef = np.asarray(obs["robot0_eef_pos"])
+        handle = np.asarray(obs["grasp_pos"])
+        self.timer += 1
+        gripper = 1.0
+        if self.phase == 0:  # above the handle (OSC leaves ~2 cm of steady-state error here)
+            goal, gripper = handle + np.array([0.0, 0.0, 0.08]), -1.0
+            if np.linalg.norm(goal - eef) < 0.03 or self.timer > 50:
+                self._next()
+        elif self.phase == 1:  # onto the handle
+            goal, gripper = handle + np.array([0.0, 0.0, -0.01]), -1.0
+            if np.linalg.norm(goal - eef) < 0.015 or self.timer > 30:
+                self._next()
+        elif self.phase == 2:  # close
+            goal = eef
+            if self.timer > 10:
+                self._next()
+        elif self.phase == 3:  # push the lever down
+            goal = handle + np.array([0.0, 0.0, -0.06])
+            if self.timer > 20:
+                self._next()
+        else:  # pull: the handle rotated a little further around the hinge
+            hinge = np.asarray(obs["hinge_pos"])
+            r = handle - hinge
+            c, s = np.cos(self.step_angle), np.sin(self.step_angle)
+            goal = hinge + np.array([c * r[0] - s * r[1], s * r[0] + c * r[1], r[2]])
+        action = np.zeros(7)
+        action[:3] = np.clip((goal - eef) / STEP, -1.0, 1.0)
+        action[6] = gripper
+        return action
+
+    def _next(self) -> None:
+        self.phase += 1
+        self.timer = 0
+
+
+def robosuite_expert(task: str) -> PickPlaceExpert | DoorExpert:
     """The scripted expert of a robosuite task; raises KeyError for tasks without one."""
-    experts = {
+    experts: dict[str, Callable[[], PickPlaceExpert | DoorExpert]] = {
         "Lift": lambda: PickPlaceExpert(lift_height=0.15),
         "Stack": lambda: PickPlaceExpert(place_height=0.06, carry_height=0.12),
         "PickPlaceCan": lambda: PickPlaceExpert(place_height=0.12, carry_height=0.2),
         "NutAssemblySquare": lambda: PickPlaceExpert(
             place_height=0.06, carry_height=0.15, center_key="SquareNut_pos"
         ),
+        "Door": DoorExpert,
     }
     return experts[task]()

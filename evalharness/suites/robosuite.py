@@ -12,8 +12,9 @@ robosuite's GymWrapper is not used (under gymnasium 1.x its ``reset(seed=)`` has
 
 Observations are robosuite's observation dict (low-dimensional by default; camera images with
 ``camera_obs = true``, which needs ``MUJOCO_GL=egl`` or ``osmesa``), plus two entries the adapter
-adds for scripted experts: ``grasp_pos`` (the point to grasp) and, for tasks with a goal,
-``target_pos``. Stage flags: ``approach`` (end effector within 5 cm of ``grasp_pos``),
+adds for scripted experts: ``grasp_pos`` (the point to grasp), for tasks with a goal
+``target_pos``, and for Door ``hinge_pos`` (a point on the hinge axis).
+Stage flags: ``approach`` (end effector within 5 cm of ``grasp_pos``),
 ``grasped`` (robosuite's finger-pad contact check), ``lifted`` (object 4 cm above its start).
 """
 
@@ -43,6 +44,7 @@ class RobosuiteTask:
     grasp_pos: Callable[[Any], np.ndarray]
     target_pos: Callable[[Any], np.ndarray] | None = None
     stages: tuple[str, ...] = ("approach", "grasped", "lifted")
+    extras: Callable[[Any], dict[str, np.ndarray]] | None = None  # more observation entries
 
 
 def _body_pos(env: Any, obj: Any) -> np.ndarray:
@@ -51,6 +53,10 @@ def _body_pos(env: Any, obj: Any) -> np.ndarray:
 
 def _site_pos(env: Any, site: str) -> np.ndarray:
     return np.array(env.sim.data.site_xpos[env.sim.model.site_name2id(site)])
+
+
+def _hinge_pos(env: Any) -> np.ndarray:
+    return np.array(env.sim.data.xanchor[env.sim.model.joint_name2id(env.door.joints[0])])
 
 
 def _can(env: Any) -> Any:
@@ -87,6 +93,7 @@ TASKS: dict[str, RobosuiteTask] = {
         lambda e: e.door,
         lambda e: np.array(e._handle_xpos),
         stages=("approach", "grasped"),
+        extras=lambda e: {"hinge_pos": _hinge_pos(e)},
     ),
 }
 
@@ -177,6 +184,8 @@ class RobosuiteTaskEnv:
         obs["grasp_pos"] = self.info.grasp_pos(self._env)
         if self.info.target_pos is not None:
             obs["target_pos"] = self.info.target_pos(self._env)
+        if self.info.extras is not None:
+            obs.update(self.info.extras(self._env))
         return obs
 
     def step(self, action: np.ndarray) -> StepResult:
