@@ -125,7 +125,8 @@ def test_segfaulting_policy_marks_one_trial_error(tmp_path, cli):
     assert bad["status"] == "error" and "worker process died" in bad["error"]
     assert "-11" in bad["error"]
     assert (frame.drop("smoke/reach-v3/0/1")["status"] == "ok").all()
-    assert "errors" in proc.stdout and "reach-v3                 1/4" not in proc.stdout
+    reach_row = next(line for line in proc.stdout.splitlines() if line.startswith("reach-v3"))
+    assert reach_row.split()[-2:] == ["1", "0"]  # the table reports 1 error, 0 timeouts
 
 
 def test_hanging_trial_times_out(tmp_path, cli):
