@@ -52,17 +52,21 @@ class TrialRecord:
         return data
 
     @classmethod
-    def failed(cls, trial: Trial, status: str, error: str, duration_s: float = 0.0) -> TrialRecord:
+    def of(cls, trial: Trial, status: str, success: bool, **fields: Any) -> TrialRecord:
+        """A record for `trial`: its key, seeds and repeat, plus the given outcome fields."""
         return cls(
             key=trial.key,
             scene_seed=trial.seeds.scene,
             noise_seed=trial.seeds.noise,
             status=status,
-            success=False,
-            error=error,
-            duration_s=duration_s,
+            success=success,
             repeat=trial.repeat,
+            **fields,
         )
+
+    @classmethod
+    def failed(cls, trial: Trial, status: str, error: str, duration_s: float = 0.0) -> TrialRecord:
+        return cls.of(trial, status, False, error=error, duration_s=duration_s)
 
 
 def make_context(trial: Trial, env: TaskEnv, adapter: str) -> TrialContext:
@@ -138,15 +142,12 @@ def run_trial(trial: Trial, env: TaskEnv, policy: Any, adapter: str) -> TrialRec
         if tb:
             text += f" (at {tb[-1].filename}:{tb[-1].lineno})"
         return TrialRecord.failed(trial, ERROR, text, time.perf_counter() - start)
-    return TrialRecord(
-        key=trial.key,
-        scene_seed=trial.seeds.scene,
-        noise_seed=trial.seeds.noise,
-        status=OK,
-        success=success,
+    return TrialRecord.of(
+        trial,
+        OK,
+        success,
         stages=stages,
         metrics=metrics,
         steps=steps,
         duration_s=time.perf_counter() - start,
-        repeat=trial.repeat,
     )

@@ -67,6 +67,8 @@ def train(variant: str, tasks: str, out_dir: str, epochs: str, demos: int, seed:
 
 
 def main() -> None:
+    import sys
+
     from evalharness.cli import cli
 
-    cli.main(["train", *__import__("sys").argv[1:]], prog_name="evalharness-train")
+    cli.main(["train", *sys.argv[1:]], prog_name="evalharness-train")

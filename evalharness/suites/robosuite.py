@@ -147,7 +147,6 @@ class RobosuiteTaskEnv:
         task: str,
         options: Mapping[str, Any],
         horizon: int = 1000,
-        info: RobosuiteTask | None = None,
     ) -> None:
         robosuite = _import_robosuite()
         from robosuite.controllers import load_composite_controller_config
@@ -159,7 +158,7 @@ class RobosuiteTaskEnv:
             controller=options.get("controller"), robot=kwargs["robots"]
         )
         self.task = task
-        self.info = info or TASKS[task]
+        self.info = TASKS[task]
         self._env = robosuite.make(**kwargs)
         low, high = self._env.action_spec
         self.action_low = np.asarray(low, dtype=np.float64)
