@@ -113,7 +113,9 @@ def test_robocasa_scenes_and_kwargs():
     kwargs = robocasa.make_kwargs("PickPlaceCounterToCabinet", (6, 9), options)
     assert kwargs["layout_and_style_ids"] == [[6, 9]]
     assert kwargs["camera_names"] == list(robocasa.CAMERAS)
-    assert kwargs["obj_instance_split"] == "B" and kwargs["robots"] == "PandaOmron"
+    assert kwargs["obj_instance_split"] == "target" and kwargs["robots"] == "PandaOmron"
+    v0 = robocasa.make_kwargs("PnPCounterToCab", (6, 9), options, generation=0)
+    assert v0["obj_instance_split"] == "B"
     assert kwargs["use_camera_obs"] and kwargs["has_offscreen_renderer"]
     assert kwargs["ignore_done"] and not kwargs["has_renderer"]
     json.dumps(kwargs)  # plain data: recordable
