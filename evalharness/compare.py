@@ -23,7 +23,7 @@ from evalharness.stats.intervals import Interval, tango, wilson
 from evalharness.stats.mcnemar import DEFAULT_THRESHOLD, McNemarResult, mcnemar
 from evalharness.stats.multiplicity import holm
 
-POOLED = "Average"
+POOLED = "pooled"  # the table of every paired trial (not a mean over tasks)
 
 
 @dataclass(frozen=True)
@@ -36,6 +36,8 @@ class Pairing:
     dropped_base / dropped_other: keys only in that run (dropped by --allow-partial).
     errors_base / errors_other: trials with status error or timeout on each side.
     excluded: pairs removed by errors='exclude'.
+    vanished: (task, pairs) of the tasks that errors='exclude' emptied: every pair of the task
+        had an error or timeout on a side, so it has no table and is not tested.
     """
 
     frame: pd.DataFrame
@@ -45,6 +47,7 @@ class Pairing:
     errors_base: int = 0
     errors_other: int = 0
     excluded: int = 0
+    vanished: tuple[tuple[str, int], ...] = ()
 
 
 def _differences(base: Run, other: Run) -> list[str]:
@@ -124,16 +127,34 @@ def pair_runs(base: Run, other: Run, allow_partial: bool = False, errors: str = 
     errors_b = int((~merged["ok_base"]).sum())
     errors_o = int((~merged["ok_other"]).sum())
     excluded = 0
+    before = merged["task"].value_counts()
     if errors == "exclude":
         keep = merged["ok_base"] & merged["ok_other"]
         excluded = int((~keep).sum())
         merged = merged[keep]
+        if len(merged) == 0:
+            raise EvalHarnessError(
+                f"cannot compare {label} with --errors exclude: every one of the {excluded}"
+                " paired trials has an error or timeout on at least one side (use --errors fail,"
+                " or fix the errors and rerun with --resume --retry-errors)"
+            )
     for side in ("base", "other"):
         merged[f"success_{side}"] = merged[f"success_{side}"].astype(bool) & merged[f"ok_{side}"]
     order = [t for t in base.info["suite"].get("tasks", []) if t in set(merged["task"])]
     order += sorted(set(merged["task"]) - set(order))
     merged = merged.sort_values(["episode", "trial"]).reset_index(drop=True)
-    return Pairing(merged, tuple(order), len(only_b), len(only_o), errors_b, errors_o, excluded)
+    gone = [t for t in base.info["suite"].get("tasks", []) if t in before and t not in order]
+    gone += sorted(set(before.index) - set(order) - set(gone))
+    return Pairing(
+        merged,
+        tuple(order),
+        len(only_b),
+        len(only_o),
+        errors_b,
+        errors_o,
+        excluded,
+        tuple((t, int(before[t])) for t in gone),
+    )
 
 
 @dataclass(frozen=True)
@@ -200,12 +221,20 @@ def _nan_to_none(x: float) -> float | None:
 
 @dataclass(frozen=True)
 class StageRow:
-    """Conditional stage rates of one run: each stage given the previous one (protocol §5)."""
+    """Conditional stage rates of one run: each stage given the previous one (protocol §5).
+
+    n: the trials that report every stage flag of the table (of the paired trials; the trials of
+    tasks without one of the flags are not in it). stages: (stage, P(stage | previous stage)),
+    the last entry being success given the last stage. overall: the product of the chain, i.e.
+    the fraction of the n trials that reached every stage and succeeded (protocol §5: 57.78 x
+    51.92 x 85.19 x 86.96 % = 22.22 %). success: the plain success rate of the same n trials;
+    it exceeds `overall` when trials succeed without raising a flag."""
 
     run: str
     n: int
-    stages: tuple[tuple[str, float], ...]  # (stage, P(stage | previous stage))
+    stages: tuple[tuple[str, float], ...]
     overall: float
+    success: float = float("nan")
 
 
 @dataclass(frozen=True)
@@ -313,7 +342,9 @@ def stage_rows(
         now = reached & sub[col].to_numpy(bool)
         rates.append((name, float(now.sum() / reached.sum()) if reached.sum() else float("nan")))
         reached = now
-    return StageRow(label, len(sub), tuple(rates), float(sub[success_col].to_numpy(bool).mean()))
+    overall = float(reached.sum() / len(sub))  # = the product of the chain
+    success = float(sub[success_col].to_numpy(bool).mean())
+    return StageRow(label, len(sub), tuple(rates), overall, success)
 
 
 @dataclass(frozen=True)
@@ -332,6 +363,30 @@ def stage_names(frame: pd.DataFrame) -> list[str]:
     return [c.removeprefix("stage.") for c in frame.columns if c.startswith("stage.")]
 
 
+def label_runs(runs: Sequence[Run], labels: Sequence[str] = ()) -> list[Run]:
+    """Give each run its report label: `labels` in order (one per run, or none), else the file
+    stem, lengthened with parent directories until the labels are distinct (`a/run`, `b/run`)."""
+    if labels:
+        if len(labels) != len(runs):
+            raise EvalHarnessError(
+                f"--label given {len(labels)} time(s) for {len(runs)} runs: give one per run,"
+                " baseline first"
+            )
+        names = list(labels)
+    else:
+        depth = 1
+        parts = [run.path.with_suffix("").parts for run in runs]
+        names = ["/".join(p[-depth:]) for p in parts]
+        while len(set(names)) < len(names) and depth < max(len(p) for p in parts):
+            depth += 1
+            names = ["/".join(p[-depth:]) for p in parts]
+    if len(set(names)) < len(names):
+        if labels:
+            raise EvalHarnessError(f"--label values must be distinct, got {names}")
+        names = [f"{name} #{i + 1}" for i, name in enumerate(names)]  # one file given twice
+    return [replace(run, name=name) for run, name in zip(runs, names, strict=True)]
+
+
 def compare_runs(
     baseline: Run,
     others: Sequence[Run],
@@ -340,11 +395,15 @@ def compare_runs(
     method: str = "auto",
     threshold: int = DEFAULT_THRESHOLD,
     alpha: float = 0.05,
+    labels: Sequence[str] = (),
 ) -> CompareReport:
     """Compare each run in `others` with `baseline` (see `pair_runs`, `compare_pairing`), and
-    build the stage table over the baseline's paired trials when stages exist."""
+    build the stage table over the baseline's paired trials when stages exist. `labels` name
+    the runs in the report (see `label_runs`)."""
     if not 0 < alpha < 1:
         raise EvalHarnessError(f"--alpha must be in (0, 1), got {alpha}")
+    baseline, *rest = label_runs([baseline, *others], labels)
+    others = rest
     comparisons = []
     for run in others:
         pairing = pair_runs(baseline, run, allow_partial, errors)
@@ -359,3 +418,25 @@ def compare_runs(
             if row is not None:
                 stages.append(row)
     return CompareReport(baseline, tuple(comparisons), tuple(others), tuple(stages), alpha)
+
+
+def report_warnings(report: CompareReport) -> list[str]:
+    """What a reader of the comparison must not miss: incomplete run files, trials dropped by
+    --allow-partial, pairs excluded for errors, tasks that exclusion emptied."""
+    out = []
+    for run in (report.baseline, *report.others):
+        if not run.complete or run.missing:
+            out.append(f"run {run.label} is incomplete: {run.state()}")
+    for run, c in zip(report.others, report.comparisons, strict=True):
+        p = c.pairing
+        if p.dropped_base or p.dropped_other:
+            out.append(
+                f"{len(p.frame)} trials paired; dropped as unpaired (--allow-partial):"
+                f" {p.dropped_base} of {report.baseline.label}, {p.dropped_other} of {run.label}"
+            )
+        for task, n in p.vanished:
+            out.append(
+                f"task {task} is not tested: all its {n} pairs were excluded for errors or"
+                " timeouts (--errors exclude)"
+            )
+    return out

@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from evalharness.compare import Comparison, TableResult
+from evalharness.stats.mcnemar import min_discordant, smallest_p
 
 REQUIREMENTS = ("no-regression", "improvement")
 
@@ -20,16 +21,35 @@ class Check:
 
 @dataclass(frozen=True)
 class GateDecision:
+    """The verdict, the checked tables, and warnings the reader must not miss (incomplete
+    runs, dropped or excluded trials, a test that could not have rejected)."""
+
     passed: bool
     require: str
     alpha: float
     checks: tuple[Check, ...]
+    warnings: tuple[str, ...] = ()
 
     @property
     def summary(self) -> str:
         verdict = "PASS" if self.passed else "FAIL"
         failed = [c for c in self.checks if not c.passed]
         return f"{verdict}: " + (failed[0].reason if failed else self.checks[0].reason)
+
+
+def underpowered(t: TableResult, alpha: float) -> str | None:
+    """Why the table's test could not reject at `alpha` whatever the outcome, or None."""
+    n = t.b + t.c
+    low = smallest_p(n, t.mcnemar.requested)
+    if low < alpha:
+        return None
+    need = min_discordant(alpha, t.mcnemar.requested)
+    return (
+        f"UNDERPOWERED: {t.task} has {n} discordant pairs; the smallest p value"
+        f" {t.mcnemar.requested} McNemar can give with {n} is {low:.4g} >= alpha={alpha}, so no"
+        f" regression could have been detected (at least {need} discordant pairs are needed;"
+        " run more trials, see `evalharness plan`)"
+    )
 
 
 def _describe(t: TableResult, p: float, p_label: str) -> str:
@@ -60,20 +80,59 @@ def decide(
     alpha: float = 0.05,
     require: str = "no-regression",
     per_task: bool = False,
+    min_discordant_pairs: int = 0,
+    fail_underpowered: bool = False,
+    notes: tuple[str, ...] = (),
 ) -> GateDecision:
     """Decide on the pooled table (two-sided McNemar; the direction is the sign of c - b).
 
     no-regression fails when the candidate is significantly worse; improvement fails unless it
     is significantly better. With per_task, each task is also checked for a significant
-    regression using Holm-adjusted p values (the family being the tasks)."""
+    regression using Holm-adjusted p values (the family being the tasks); a task that
+    --errors exclude emptied cannot be checked (EvalHarnessError). A pooled table whose test
+    could not reject whatever the outcome is reported as UNDERPOWERED (a warning); it fails the
+    gate with fail_underpowered, and so do fewer than min_discordant_pairs discordant pairs.
+    `notes` are carried into the decision's warnings."""
+    from evalharness.errors import EvalHarnessError
+
     if require not in REQUIREMENTS:
         raise ValueError(f"require must be one of {REQUIREMENTS}, got {require!r}")
     if not 0 < alpha < 1:
         raise ValueError(f"alpha must be in (0, 1), got {alpha}")
-    checks = [_check(comparison.pooled, require, alpha, use_holm=False)]
+    pooled = comparison.pooled
+    checks = [_check(pooled, require, alpha, use_holm=False)]
+    warnings = list(notes)
+    weak = underpowered(pooled, alpha)
+    if weak is not None:
+        warnings.append(weak)
+        if fail_underpowered:
+            checks.append(Check("power", False, f"--fail-underpowered: {weak}"))
+    n = pooled.b + pooled.c
+    if min_discordant_pairs and n < min_discordant_pairs:
+        checks.append(
+            Check(
+                "min-discordant",
+                False,
+                f"--min-discordant {min_discordant_pairs}: only {n} discordant pairs"
+                f" (b={pooled.b} c={pooled.c}); the comparison carries too little evidence",
+            )
+        )
     if per_task:
+        vanished = comparison.pairing.vanished
+        if vanished:
+            raise EvalHarnessError(
+                "cannot decide --per-task: "
+                + ", ".join(f"task {t} has no pairs left ({k} excluded)" for t, k in vanished)
+                + " after --errors exclude"
+            )
         checks += [_check(t, require, alpha, use_holm=True) for t in comparison.tasks]
-    return GateDecision(all(c.passed for c in checks), require, alpha, tuple(checks))
+        warnings += [
+            f"per task: {w}"
+            for w in (underpowered(t, alpha) for t in comparison.tasks)
+            if w is not None
+        ]
+    passed = all(c.passed for c in checks)
+    return GateDecision(passed, require, alpha, tuple(checks), tuple(warnings))
 
 
 def junit_xml(decision: GateDecision, suite_name: str = "evalharness.gate") -> str:
@@ -88,6 +147,12 @@ def junit_xml(decision: GateDecision, suite_name: str = "evalharness.gate") -> s
         f'  <testsuite name={quoteattr(suite_name)} tests="{len(decision.checks)}" '
         f'failures="{failures}" errors="0">',
     ]
+    if decision.warnings:
+        lines.append("    <properties>")
+        lines += [
+            f'      <property name="warning" value={quoteattr(w)}/>' for w in decision.warnings
+        ]
+        lines.append("    </properties>")
     for c in decision.checks:
         name = quoteattr(f"{decision.require}[{c.name}]")
         if c.passed:
@@ -101,5 +166,8 @@ def junit_xml(decision: GateDecision, suite_name: str = "evalharness.gate") -> s
                 f"<failure message={quoteattr(c.reason)}>{escape(c.reason)}</failure>"
                 "</testcase>"
             )
+    if decision.warnings:
+        text = "\n".join(f"WARNING: {w}" for w in decision.warnings)
+        lines.append(f"    <system-err>{escape(text)}</system-err>")
     lines += ["  </testsuite>", "</testsuites>", ""]
     return "\n".join(lines)

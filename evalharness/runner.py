@@ -3,26 +3,36 @@
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 import platform
 import re
 import sys
 import tempfile
-from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass, field, replace
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
 from evalharness import SCHEMA_VERSION, __version__
-from evalharness.errors import EvalHarnessError
+from evalharness.errors import EvalHarnessError, RunFailed, RunInterrupted
 from evalharness.executors.local import LocalExecutor, WorkerSpec
-from evalharness.policies.loader import policy_modules
+from evalharness.outputs import ensure_dir
+from evalharness.policies.loader import code_identity, policy_modules
 from evalharness.record.reader import Run, read_run
+from evalharness.record.reader import trial_key_string as key_string_of
 from evalharness.record.writer import RunWriter, copy_run
-from evalharness.rollout import TrialRecord
+from evalharness.rollout import OK, TrialRecord
 from evalharness.scenarios import Scenario, Trial, key_string
-from evalharness.suites import Suite, adapter_modules, check_tasks, load_adapter, package_version
+from evalharness.suites import (
+    Suite,
+    adapter_modules,
+    check_options,
+    check_tasks,
+    load_adapter,
+    package_version,
+)
 
 
 @dataclass(frozen=True)
@@ -39,27 +49,36 @@ class RunConfig:
     repeat: int = 0
     force: bool = False
     resume: bool = False
+    retry_errors: bool = False
     max_errors: int | None = None
     command: str = ""
 
 
-class RunStopped(EvalHarnessError):
-    """The run was stopped by --max-errors (exit code 3). The run file stays valid."""
-
-    exit_code = 3
+__all__ = ["RunFailed", "RunInterrupted"]  # raised by execute(); defined in errors.py
 
 
-class RunInterrupted(Exception):
-    """Ctrl-C or SIGTERM: the run file was closed validly with `recorded` of `planned` trials."""
-
-    def __init__(self, out: Path, recorded: int, planned: int) -> None:
-        super().__init__(f"interrupted: {recorded} of {planned} trials recorded in {out}")
-        self.out, self.recorded, self.planned = out, recorded, planned
+def _slug(text: str) -> str:
+    return re.sub(r"[^A-Za-z0-9_.-]+", "_", text).strip("_")
 
 
-def default_out(policy: str, scenario: Scenario) -> Path:
-    name = re.sub(r"[^A-Za-z0-9_.-]+", "_", policy.removeprefix("plugin:")).strip("_")
-    return Path("runs") / f"{scenario.name}-{name}-seed{scenario.seed}.mcap"
+def default_out(
+    policy: str,
+    scenario: Scenario,
+    checkpoint: str | None = None,
+    policy_args: Mapping[str, Any] | None = None,
+) -> Path:
+    """`runs/<suite>-<policy>[-<checkpoint>][-args<digest>]-seed<seed>.mcap`: two checkpoints
+    or two argument sets of one policy never share a default file. The checkpoint part is its
+    file stem (with the parent directory's name, `early_fusion-epoch_80`); the arguments part is
+    the first 8 hex digits of SHA-256 of their canonical JSON."""
+    parts = [scenario.name, _slug(policy.removeprefix("plugin:"))]
+    if checkpoint:
+        ck = Path(checkpoint)
+        parts.append(_slug(f"{ck.parent.name}-{ck.stem}" if ck.parent.name else ck.stem))
+    if policy_args:
+        blob = json.dumps(dict(policy_args), sort_keys=True, default=str)
+        parts.append("args" + hashlib.sha256(blob.encode()).hexdigest()[:8])
+    return Path("runs") / ("-".join(parts) + f"-seed{scenario.seed}.mcap")
 
 
 def checkpoint_digest(path: str | None) -> str | None:
@@ -88,11 +107,7 @@ def check_output(out: Path, force: bool, resume: bool = False) -> None:
             f"output file {out} already exists; pass --resume to continue it or --force to"
             " replace it"
         )
-    parent = out.parent if str(out.parent) else Path(".")
-    try:
-        parent.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise EvalHarnessError(f"cannot create output directory {parent}: {exc.strerror}") from None
+    parent = ensure_dir(out.parent)
     try:  # a real probe: os.access says yes to root even on a read-only file system
         with tempfile.NamedTemporaryFile(dir=parent, prefix=".evalharness-probe-"):
             pass
@@ -112,6 +127,7 @@ def run_info(cfg: RunConfig, suite: Suite) -> dict[str, Any]:
             "args": dict(cfg.policy_args),
             "checkpoint": cfg.checkpoint,
             "checkpoint_digest": checkpoint_digest(cfg.checkpoint),
+            "code": code_identity(cfg.policy),
         },
         "suite": {
             "name": sc.name,
@@ -158,6 +174,7 @@ _RESUME_FIELDS = (
     ("policy args", ("policy", "args")),
     ("checkpoint", ("policy", "checkpoint")),
     ("checkpoint content", ("policy", "checkpoint_digest")),
+    ("policy code", ("policy", "code")),
     ("suite", ("suite", "name")),
     ("scenario (trial manifest)", ("suite", "manifest_digest")),
     ("seed", ("seed",)),
@@ -172,12 +189,21 @@ def _get(info: Mapping[str, Any], path: tuple[str, ...]) -> Any:
     return value
 
 
+def _describe_difference(old: Any, new: Any) -> str:
+    if isinstance(old, Mapping) and isinstance(new, Mapping):
+        keys = [k for k in dict.fromkeys([*old, *new]) if old.get(k) != new.get(k)]
+        return ", ".join(f"{k} {old.get(k)!r} -> {new.get(k)!r}" for k in keys)
+    return f"file has {old!r}, this run {new!r}"
+
+
 def settings_differences(old: Mapping[str, Any], new: Mapping[str, Any]) -> list[str]:
-    """What differs between the run info of a file and of a new run (for --resume)."""
+    """What differs between the run info of a file and of a new run (for --resume). The policy's
+    code identity is compared when the file records one (files of evalharness 0.1 do not)."""
     return [
-        f"{label}: file has {_get(old, path)!r}, this run {_get(new, path)!r}"
+        f"{label}: {_describe_difference(_get(old, path), _get(new, path))}"
         for label, path in _RESUME_FIELDS
         if _get(old, path) != _get(new, path)
+        and not (label == "policy code" and _get(old, path) is None)
     ]
 
 
@@ -187,17 +213,56 @@ def _previous(cfg: RunConfig, info: dict[str, Any]) -> Run | None:
     old = read_run(cfg.out)
     diffs = settings_differences(old.info, info)
     if diffs:
-        raise EvalHarnessError(f"cannot resume {cfg.out}: settings differ ({'; '.join(diffs)})")
+        raise EvalHarnessError(
+            f"cannot resume {cfg.out}: settings differ ({'; '.join(diffs)});"
+            " --force starts the file over"
+        )
     return old
+
+
+def _without(run: Run, keys: set[str]) -> Run:
+    """`run` without the trials whose key is in `keys` (the ones --retry-errors runs again)."""
+    kept = [
+        (m, t)
+        for m, t in zip(run.records, run.log_times, strict=True)
+        if key_string_of(m) not in keys
+    ]
+    frame = run.trials[~run.trials["key"].isin(keys)] if len(run.trials) else run.trials
+    return replace(
+        run,
+        records=tuple(m for m, _ in kept),
+        log_times=tuple(t for _, t in kept),
+        trials=frame.reset_index(drop=True),
+    )
+
+
+def _check_policy(policy: Any, cfg: RunConfig) -> None:
+    """Ask the policy whether it can run this suite's tasks (its optional `validate`)."""
+    validate = getattr(policy, "validate", None)
+    if not callable(validate):
+        return
+    try:
+        validate(cfg.scenario.adapter, tuple(cfg.scenario.task_names))
+    except EvalHarnessError:
+        raise
+    except Exception as exc:
+        raise EvalHarnessError(
+            f"policy {cfg.policy!r} refuses suite {cfg.scenario.name!r}: {exc}"
+        ) from None
 
 
 def prepare(cfg: RunConfig) -> PreparedRun:
     """Validate everything a run needs before any trial starts; raise EvalHarnessError."""
     from evalharness.policies.loader import build_policy
 
+    if cfg.force and cfg.resume:
+        raise EvalHarnessError("--force and --resume exclude each other")
+    if cfg.retry_errors and not cfg.resume:
+        raise EvalHarnessError("--retry-errors only applies with --resume")
     check_output(cfg.out, cfg.force, cfg.resume)
     if cfg.max_errors is not None and cfg.max_errors < 0:
         raise EvalHarnessError(f"--max-errors must be >= 0, got {cfg.max_errors}")
+    check_options(cfg.scenario)
     trials = cfg.scenario.trials(cfg.repeat)
     spec = WorkerSpec(cfg.scenario.adapter, cfg.policy, cfg.checkpoint, dict(cfg.policy_args))
     executor = LocalExecutor(
@@ -211,7 +276,10 @@ def prepare(cfg: RunConfig) -> PreparedRun:
         suite = load_adapter(cfg.scenario.adapter)
         check_tasks(suite, cfg.scenario.task_names, cfg.scenario.name)
         policy = build_policy(cfg.policy, cfg.checkpoint, cfg.policy_args)  # fail fast
-        policy.close()
+        try:
+            _check_policy(policy, cfg)
+        finally:
+            policy.close()
         info = run_info(cfg, suite)
         info["command"] = cfg.command or " ".join(sys.argv)
         previous = _previous(cfg, info)
@@ -220,6 +288,11 @@ def prepare(cfg: RunConfig) -> PreparedRun:
         raise
     todo = trials
     if previous is not None:
+        retried: set[str] = set()
+        if cfg.retry_errors and len(previous.trials):
+            failed = previous.trials[previous.trials["status"] != OK]
+            retried = set(failed["key"])
+            previous = _without(previous, retried)
         done = set(previous.trials["key"]) if len(previous.trials) else set()
         todo = [t for t in trials if key_string(t.key, t.repeat) not in done]
         resumes = [
@@ -228,6 +301,7 @@ def prepare(cfg: RunConfig) -> PreparedRun:
                 "command": info["command"],
                 "started_at": info["started_at"],
                 "recovered": len(previous.records),
+                "retried": len(retried),
                 "versions": info["versions"],
             },
         ]
@@ -254,7 +328,7 @@ def execute(
 ) -> list[TrialRecord]:
     """Run the trials of a prepared run, writing each to the run file as it finishes.
 
-    Returns the records of this session. Raises RunStopped when --max-errors is exceeded and
+    Returns the records of this session. Raises RunFailed when --max-errors is exceeded and
     RunInterrupted on Ctrl-C / SIGTERM; the run file is closed validly in both cases."""
     prepared = run if isinstance(run, PreparedRun) else prepare(run)
     cfg, trials = prepared.cfg, prepared.trials
@@ -271,10 +345,13 @@ def execute(
                 on_record(rec)
             errors += rec.status != "ok"
             if cfg.max_errors is not None and errors > cfg.max_errors:
-                raise RunStopped(
+                groups = error_groups(records)
+                raise RunFailed(
                     f"stopped after {errors} failed trials (error/timeout) in this session"
                     f" (--max-errors {cfg.max_errors}); {writer.count} trials are recorded in"
-                    f" {cfg.out}; fix the cause, then rerun with --resume"
+                    f" {cfg.out}; most frequent cause: {groups[0].message}; fix the cause, then"
+                    " rerun with --resume --retry-errors",
+                    format_error_groups(groups),
                 )
 
         try:
@@ -283,3 +360,54 @@ def execute(
         except KeyboardInterrupt:
             raise RunInterrupted(cfg.out, writer.count, prepared.planned) from None
     return records
+
+
+@dataclass(frozen=True)
+class ErrorGroup:
+    """Trials that failed with the same message: how many, and one of their keys."""
+
+    message: str
+    status: str
+    count: int
+    example: str
+
+
+def error_groups(records: Iterable[TrialRecord | Mapping[str, Any]]) -> list[ErrorGroup]:
+    """The distinct error/timeout messages of `records` (TrialRecords or decoded trial
+    messages), most frequent first (ties: first seen)."""
+    groups: dict[tuple[str, str], list[str]] = {}
+    for rec in records:
+        if isinstance(rec, TrialRecord):
+            status, error, key = rec.status, rec.error, key_string(rec.key, rec.repeat)
+        else:
+            status, error, key = rec["status"], rec.get("error"), key_string_of(rec)
+        if status != OK:
+            groups.setdefault((status, error or status), []).append(key)
+    ordered = sorted(groups.items(), key=lambda item: -len(item[1]))
+    return [ErrorGroup(msg, status, len(keys), keys[0]) for (status, msg), keys in ordered]
+
+
+def format_error_groups(groups: Sequence[ErrorGroup], limit: int = 10) -> list[str]:
+    """A short summary (like pytest's): one line per distinct message, with a count and an
+    example trial key."""
+    if not groups:
+        return []
+    total = sum(g.count for g in groups)
+    lines = [f"failed trials: {total} ({len(groups)} distinct error message(s))"]
+    for g in groups[:limit]:
+        lines.append(f"  {g.count:>4} x {g.status.upper()} {g.message}  (e.g. {g.example})")
+    if len(groups) > limit:
+        lines.append(f"  ... and {len(groups) - limit} more (see `evalharness inspect --json`)")
+    return lines
+
+
+def check_usable(records: Sequence[Mapping[str, Any]], out: Path, details: bool = True) -> None:
+    """RunFailed (exit 3) when a run file holds trials and none of them ended 'ok': a run in
+    which the policy or the env failed every time has no result to report. `details`: carry
+    the error summary (off when the caller printed it already)."""
+    if records and all(r["status"] != OK for r in records):
+        raise RunFailed(
+            f"every one of the {len(records)} trials in {out} ended in error or timeout: there"
+            " is no result; fix the cause, then rerun with --resume --retry-errors",
+            format_error_groups(error_groups(records)) if details else (),
+        )

@@ -15,9 +15,10 @@ from typing import Any
 import numpy as np
 
 from evalharness.errors import EvalHarnessError
+from evalharness.outputs import ensure_dir
 from evalharness.record.reader import read_run
-from evalharness.report.summary import TaskSummary, frame_outcomes, summarize
-from evalharness.runner import RunConfig, execute, prepare
+from evalharness.report.summary import POOLED, TASK_MEAN, TaskSummary, frame_outcomes, summarize
+from evalharness.runner import RunConfig, check_usable, execute, prepare
 from evalharness.scenarios import Scenario
 
 
@@ -26,10 +27,15 @@ class SweepPoint:
     epoch: int
     checkpoint: str
     run_file: Path
-    rows: tuple[TaskSummary, ...]  # per task, then the pooled "Average"
+    rows: tuple[TaskSummary, ...]  # per task, the pooled row, then the task mean if it differs
 
-    def rate(self, task: str = "Average") -> float:
+    def rate(self, task: str = POOLED) -> float:
         return next(r.rate for r in self.rows if r.task == task)
+
+    @property
+    def pooled(self) -> TaskSummary:
+        """The row that selects the best checkpoint: the pooled rate over all trials."""
+        return next(r for r in self.rows if r.task == POOLED)
 
 
 @dataclass(frozen=True)
@@ -61,11 +67,13 @@ def checkpoint_paths(template: str, epochs: Sequence[int]) -> dict[int, str]:
 def _evaluate(
     base: RunConfig, checkpoint: str, scenario: Scenario, out: Path, on_run: Callable[[str], None]
 ) -> tuple[TaskSummary, ...]:
-    cfg = replace(base, checkpoint=checkpoint, scenario=scenario, out=out, resume=True)
+    cfg = replace(base, checkpoint=checkpoint, scenario=scenario, out=out, resume=not base.force)
     prepared = prepare(cfg)
     on_run(f"{out}: {len(prepared.trials)} of {prepared.planned} trials to run")
     execute(prepared)
-    return tuple(summarize(frame_outcomes(read_run(out).trials), scenario.task_names))
+    run = read_run(out)
+    check_usable(run.records, out)
+    return tuple(summarize(frame_outcomes(run.trials), scenario.task_names))
 
 
 def run_sweep(
@@ -79,17 +87,17 @@ def run_sweep(
     """Evaluate every epoch (one run file each, resumed if present), then confirm the best on a
     held-out master seed (default: the scenario's seed + 1000)."""
     paths = checkpoint_paths(template, epochs)
-    out_dir.mkdir(parents=True, exist_ok=True)
     sc = base.scenario
+    seed = sc.seed + 1000 if confirm_seed is None else confirm_seed
+    if seed == sc.seed:
+        raise EvalHarnessError("--confirm-seed must differ from the sweep's seed (held-out trials)")
+    ensure_dir(out_dir)
     points = []
     for epoch, path in paths.items():
         rows = _evaluate(base, path, sc, out_dir / f"epoch_{epoch}.mcap", on_run)
         points.append(SweepPoint(epoch, path, out_dir / f"epoch_{epoch}.mcap", rows))
     best = points[select_best([p.rate() for p in points])]
     per_task = {t: points[select_best([p.rate(t) for p in points])].epoch for t in sc.task_names}
-    seed = sc.seed + 1000 if confirm_seed is None else confirm_seed
-    if seed == sc.seed:
-        raise EvalHarnessError("--confirm-seed must differ from the sweep's seed (held-out trials)")
     confirm_sc = sc.narrow(seed=seed)
     confirm_file = out_dir / f"confirm_epoch_{best.epoch}_seed{seed}.mcap"
     rows = _evaluate(base, best.checkpoint, confirm_sc, confirm_file, on_run)
@@ -105,14 +113,18 @@ def run_sweep(
 def sweep_json(result: SweepResult) -> dict[str, Any]:
     def rows(point: SweepPoint) -> dict[str, Any]:
         return {
-            r.task: {
-                "successes": r.successes,
-                "trials": r.trials,
-                "rate": r.rate,
-                "ci": [r.low, r.high],
-                "errors": r.errors,
-                "timeouts": r.timeouts,
-            }
+            r.task: (
+                {"rate": r.rate, "tasks": r.trials}
+                if r.task == TASK_MEAN
+                else {
+                    "successes": r.successes,
+                    "trials": r.trials,
+                    "rate": r.rate,
+                    "ci": [r.low, r.high],
+                    "errors": r.errors,
+                    "timeouts": r.timeouts,
+                }
+            )
             for r in point.rows
         }
 
@@ -127,6 +139,7 @@ def sweep_json(result: SweepResult) -> dict[str, Any]:
             for p in result.points
         ],
         "best_epoch": result.best_epoch,
+        "selected_by": "pooled success rate over all trials (ties: the earliest epoch)",
         "best_per_task": result.best_per_task,
         "sweep_estimate": next(p for p in result.points if p.epoch == result.best_epoch).rate(),
         "confirmation": {

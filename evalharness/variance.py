@@ -17,8 +17,9 @@ from typing import Any
 import numpy as np
 
 from evalharness.errors import EvalHarnessError
+from evalharness.outputs import ensure_dir
 from evalharness.record.reader import read_run
-from evalharness.runner import RunConfig, execute, prepare
+from evalharness.runner import RunConfig, check_usable, execute, prepare
 
 
 @dataclass(frozen=True)
@@ -47,6 +48,11 @@ class VarianceRow:
         return math.sqrt(p * (1 - p) / self.n_trials)
 
 
+def run_file(out_dir: Path, trials_per_episode: int, repeat: int) -> Path:
+    """The run file of one (trials per episode, repeat) evaluation of a variance study."""
+    return out_dir / f"tpe{trials_per_episode}_repeat{repeat}.mcap"
+
+
 def run_variance(
     base: RunConfig,
     trials_per_episode: Sequence[int],
@@ -58,20 +64,26 @@ def run_variance(
     """One run file per (trials per episode, repeat), resumed if present."""
     if repeats < 2:
         raise EvalHarnessError(f"--repeats must be >= 2 to estimate a spread, got {repeats}")
-    out_dir.mkdir(parents=True, exist_ok=True)
+    ensure_dir(out_dir)
     rows = []
     for n in trials_per_episode:
         scenario = base.scenario.narrow(trials=n)
         rates = []
         for r in range(repeats):
-            out = out_dir / f"tpe{n}_repeat{r}.mcap"
+            out = run_file(out_dir, n, r)
             cfg = replace(
-                base, scenario=scenario, out=out, resume=True, repeat=0 if fixed_noise else r
+                base,
+                scenario=scenario,
+                out=out,
+                resume=not base.force,
+                repeat=0 if fixed_noise else r,
             )
             prepared = prepare(cfg)
             on_run(f"{out}: {len(prepared.trials)} of {prepared.planned} trials to run")
             execute(prepared)
-            rates.append(float(read_run(out).trials["success"].mean()))
+            run = read_run(out)
+            check_usable(run.records, out)
+            rates.append(float(run.trials["success"].mean()))
         rows.append(VarianceRow(n, scenario.n_trials, tuple(rates)))
     return rows
 

@@ -59,3 +59,15 @@ class Slow(OraclePolicy):
     def act(self, obs):
         time.sleep(self.delay)
         return super().act(obs)
+
+
+class Flaky(_Faulty):
+    """Raises in act() of the target trial while the file named by $EVALHARNESS_TEST_FAULT
+    exists: a fault that goes away without any change to the policy's code or arguments (an
+    infrastructure failure, say)."""
+
+    def act(self, obs):
+        flag = os.environ.get("EVALHARNESS_TEST_FAULT")
+        if self.hit and flag and os.path.exists(flag):
+            raise RuntimeError("flaky infrastructure failed on purpose")
+        return super().act(obs)

@@ -59,7 +59,7 @@ def test_compare_json_has_the_documented_fields(runs, cli):
             assert field in row
         assert row["a"] + row["b"] + row["c"] + row["d"] == row["n"]
     pooled = comp["pooled"]
-    assert pooled["task"] == "Average" and pooled["n"] == 24
+    assert pooled["task"] == "pooled" and pooled["n"] == 24
     # the pooled row is the test of the pooled table, not a mean of per-task p values
     b = sum(t["b"] for t in comp["tasks"])
     c = sum(t["c"] for t in comp["tasks"])
@@ -69,10 +69,10 @@ def test_compare_json_has_the_documented_fields(runs, cli):
 
 def test_compare_formats(runs, cli, tmp_path):
     table = cli("compare", str(runs["base"]), str(runs["worse"]), str(runs["better"]))
-    assert table.returncode == 0 and table.stdout.count("Average") == 2
-    assert "stages (each conditional on the previous one)" in table.stdout
+    assert table.returncode == 0 and table.stdout.count("\npooled ") == 2
+    assert "stages:" in table.stdout and "each stage rate is conditional" in table.stdout
     md = cli("compare", str(runs["base"]), str(runs["worse"]), "--format", "md")
-    assert md.stdout.count("| Average |") == 1
+    assert md.stdout.count("| pooled |") == 1
     latex = cli(
         "compare",
         str(runs["base"]),
@@ -90,10 +90,10 @@ def test_compare_formats(runs, cli, tmp_path):
     assert r"\underline" in next(line for line in tex.splitlines() if line.startswith("base"))
     html = cli("compare", str(runs["base"]), str(runs["worse"]), "--format", "html")
     assert html.returncode == 0 and html.stdout.count("<table>") == 2  # results + stages
-    assert "<td>Average</td>" in html.stdout
+    assert "<td>pooled</td>" in html.stdout
     csv = cli("compare", str(runs["base"]), str(runs["worse"]), "--format", "csv")
     frame = pd.read_csv(pd.io.common.StringIO(csv.stdout))
-    assert list(frame["task"]) == ["reach-v3", "push-v3", "Average"]
+    assert list(frame["task"]) == ["reach-v3", "push-v3", "pooled"]
 
 
 def test_gate_exit_codes_junit_and_step_summary(runs, cli, tmp_path):

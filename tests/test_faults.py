@@ -193,6 +193,10 @@ def test_max_errors_stops_a_failing_run(tmp_path, cli):
         "--quiet",
     )
     assert proc.returncode == 3, proc.stderr
-    assert "--max-errors 2" in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+    *summary, last = proc.stderr.strip().splitlines()
+    assert last.startswith("error: stopped after 3 failed trials") and "--max-errors 2" in last
+    assert "most frequent cause: RuntimeError: policy exploded on purpose" in last
+    assert summary[0] == "failed trials: 3 (1 distinct error message(s))"
+    assert "3 x ERROR RuntimeError: policy exploded on purpose" in summary[1]
     run = read_run(out)
     assert run.complete and len(run.trials) == 3 and (run.trials["status"] == "error").all()

@@ -173,8 +173,8 @@ def test_without_torch_the_plugins_are_unavailable_with_the_hint(tmp_path):
         "sys.meta_path.insert(0, Block())\n"
         "import importlib.util\n"
         "importlib.util.find_spec = (lambda f: (lambda name, *a: None if name == 'torch' else f(name, *a)))(importlib.util.find_spec)\n"
-        "from evalharness.cli import cli\n"
-        "cli.main(sys.argv[1:])\n"
+        "from evalharness.cli import main\n"
+        "main()\n"
     )
     listing = subprocess.run(
         [sys.executable, "-c", code, "policies"], capture_output=True, text=True

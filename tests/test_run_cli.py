@@ -35,13 +35,16 @@ def test_run_writes_every_trial_and_prints_the_table(two_worker_run):
     run = read_run(out)
     assert run.complete and len(run.trials) == 8 == run.info["suite"]["n_trials"]
     assert sorted(run.trials["key"]) == sorted(str(t.key) for t in load_scenario("smoke").trials())
+    code = run.info["policy"].pop("code")
     assert run.info["policy"] == {
         "spec": "plugin:oracle",
         "args": {"noise_std": 0.8},
         "checkpoint": None,
         "checkpoint_digest": None,
     }
-    for task in ("reach-v3", "drawer-close-v3", "Average"):
+    assert code["distribution"] == "evalharness" and code["entry_point"].startswith("evalharness")
+    assert {"scipy", "statsmodels"} <= set(code["frameworks"])
+    for task in ("reach-v3", "drawer-close-v3", "pooled"):
         assert task in proc.stdout
     assert "95% CI (Wilson)" in proc.stdout and "run file:" in proc.stdout
 
@@ -136,8 +139,8 @@ def test_help_does_not_import_simulators():
     [
         (["--suite", "nosuch"], "unknown suite 'nosuch'"),
         (["--suite", "smoke", "--tasks", "reach-v9"], "unknown task 'reach-v9'"),
-        (["--suite", "smoke", "--trials", "-2"], "trials must be >= 1"),
-        (["--suite", "smoke", "--workers", "0"], "--workers must be >= 1"),
+        (["--suite", "smoke", "--trials", "-2"], "Invalid value for '--trials'"),
+        (["--suite", "smoke", "--workers", "0"], "Invalid value for '--workers'"),
         (["--suite", "smoke", "--policy-arg", "noise_std=-1"], "noise_std must be a number >= 0"),
         (["--suite", "smoke", "--checkpoint", "/nonexistent/ck.pt"], "checkpoint not found"),
     ],

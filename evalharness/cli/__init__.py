@@ -2,27 +2,45 @@
 
 Subcommands are imported only when invoked (or listed), and import heavy packages inside their
 bodies, so `evalharness --help` starts fast and never imports a simulator.
+
+Every failure leaves as one line on stderr and a documented exit code (`exit_codes`): click's
+usage errors and EvalHarnessError exit 2, a run without a usable result exits 3, Ctrl-C and
+SIGTERM exit 130 with the command that resumes, an unexpected exception is reported as an
+internal error with exit code 70 (`--debug` shows its traceback). Exit code 1 is the gate's
+"failed" and nothing else.
 """
 
 from __future__ import annotations
 
 import importlib
+import shlex
+import signal
 import sys
-from typing import Any
+from collections.abc import Sequence
 
 import click
 
 from evalharness import __version__
-from evalharness.errors import EvalHarnessError
+from evalharness.errors import EvalHarnessError, RunFailed, RunInterrupted
 
-EXIT_CODES = """\b
-Exit codes:
-  0  success (gate: passed)
-  1  gate failed (significant regression, or required improvement not shown)
-  2  bad input or usage (unknown suite, malformed file, runs that cannot be paired)
-  3  run stopped early by --max-errors (the run file is valid; --resume continues it)
-  130 interrupted (Ctrl-C / SIGTERM; the run file is valid; --resume continues it)
-"""
+INTERNAL_ERROR = 70  # EX_SOFTWARE (sysexits.h)
+
+_MEANINGS = {
+    0: "success",
+    1: "gate failed (significant regression, or required improvement not shown)",
+    2: "bad input or usage (unknown suite, malformed file, runs that cannot be paired)",
+    3: "no usable result: stopped by --max-errors, or every trial ended in error/timeout"
+    " (the run file is valid; --resume continues it)",
+    130: "interrupted (Ctrl-C / SIGTERM; the run file is valid; the resume command is printed)",
+    INTERNAL_ERROR: "internal error (a bug; --debug shows the traceback)",
+}
+
+
+def exit_codes(*codes: int) -> str:
+    """The exit-code epilog of a command that can return `codes` (70 is always possible)."""
+    lines = [f"  {code:<3} {_MEANINGS[code]}" for code in (*codes, INTERNAL_ERROR)]
+    return "\b\nExit codes:\n" + "\n".join(lines) + "\n"
+
 
 _COMMANDS = {
     "run": ("evalharness.cli.run:run", "Evaluate a policy on a suite and record a run file."),
@@ -33,14 +51,15 @@ _COMMANDS = {
     "sweep": ("evalharness.cli.studies:sweep", "Scan checkpoints; confirm the best on new seeds."),
     "variance": ("evalharness.cli.studies:variance", "Spread of success over repeated runs."),
     "train": ("evalharness.cli.train:train", "Train a reference learned policy (needs torch)."),
-    "suites": ("evalharness.cli.listing:suites", "List built-in suites and adapters."),
+    "suites": ("evalharness.cli.listing:suites", "List built-in suites, adapters and tasks."),
     "policies": ("evalharness.cli.listing:policies", "List installed policy plugins."),
 }
 
+_DEBUG = {"on": False}
+
 
 class LazyGroup(click.Group):
-    """A group whose subcommands are imported on first use; EvalHarnessError becomes one line
-    on stderr and exit code 2 (a traceback only with --debug)."""
+    """A group whose subcommands are imported on first use."""
 
     def list_commands(self, ctx: click.Context) -> list[str]:
         return list(_COMMANDS)
@@ -56,30 +75,85 @@ class LazyGroup(click.Group):
         with formatter.section("Commands"):
             formatter.write_dl([(name, help_) for name, (_, help_) in _COMMANDS.items()])
 
-    def invoke(self, ctx: click.Context) -> Any:
-        try:
-            return super().invoke(ctx)
-        except EvalHarnessError as exc:
-            if ctx.obj and ctx.obj.get("debug"):
-                raise
-            click.echo(f"error: {exc}", err=True)
-            ctx.exit(exc.exit_code)
-
 
 @click.group(
-    cls=LazyGroup, epilog=EXIT_CODES, context_settings={"help_option_names": ["-h", "--help"]}
+    cls=LazyGroup,
+    epilog=exit_codes(0, 1, 2, 3, 130),
+    context_settings={"help_option_names": ["-h", "--help"]},
 )
 @click.version_option(__version__, prog_name="evalharness")
 @click.option("--debug", is_flag=True, help="Show tracebacks instead of one-line errors.")
-@click.pass_context
-def cli(ctx: click.Context, debug: bool) -> None:
+def cli(debug: bool) -> None:
     """Statistically rigorous evaluation of robot manipulation policies."""
-    ctx.obj = {"debug": debug}
+    _DEBUG["on"] = debug
+
+
+def resume_command(argv: Sequence[str], prog_name: str = "evalharness") -> str:
+    """The command that continues an interrupted invocation: `run` gains --resume; `sweep` and
+    `variance` resume when re-run as they were. --force is dropped (it would start over)."""
+    args = [a for a in argv if a != "--force"]
+    words = [a for a in args if not a.startswith("-")]
+    if words[:1] == ["run"] and "--resume" not in args:
+        args.append("--resume")
+    return shlex.join([prog_name, *args])
+
+
+def _raise_interrupt(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt
+
+
+def run_guarded(command: click.Command, argv: Sequence[str], prog_name: str) -> int:
+    """Run a click command and turn every outcome into (message on stderr, exit code)."""
+    try:
+        previous = signal.signal(signal.SIGTERM, _raise_interrupt)
+    except ValueError:  # not the main thread (an embedding application): leave it alone
+        previous = None
+    try:
+        rv = command.main(args=list(argv), prog_name=prog_name, standalone_mode=False)
+        return rv if isinstance(rv, int) else 0
+    except (KeyboardInterrupt, click.exceptions.Abort):
+        click.echo("interrupted", err=True)
+        return 130
+    except RunInterrupted as exc:
+        click.echo(f"{exc}; resume with:\n  {resume_command(argv, prog_name)}", err=True)
+        return 130
+    except click.exceptions.NoArgsIsHelpError as exc:
+        exc.show()
+        return 2
+    except click.ClickException as exc:  # usage errors, bad option values, unreadable files
+        ctx = getattr(exc, "ctx", None)
+        where = f" (see '{ctx.command_path} --help')" if ctx is not None else ""
+        click.echo(f"error: {exc.format_message()}{where}", err=True)
+        return 2
+    except EvalHarnessError as exc:
+        if _DEBUG["on"]:
+            raise
+        for line in getattr(exc, "details", ()):
+            click.echo(line, err=True)
+        click.echo(f"error: {exc}", err=True)
+        return exc.exit_code
+    except OSError as exc:  # the environment, not the input: a full disk, a vanished file
+        if _DEBUG["on"]:
+            raise
+        where = f"{exc.filename}: " if exc.filename else ""
+        click.echo(f"error: {where}{exc.strerror or exc}", err=True)
+        return 2
+    except Exception as exc:
+        if _DEBUG["on"]:
+            raise
+        click.echo(
+            f"internal error (a bug in evalharness {__version__}; please report it with the"
+            f" output of --debug): {type(exc).__name__}: {exc}",
+            err=True,
+        )
+        return INTERNAL_ERROR
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
 
 
 def main() -> None:
-    try:
-        cli.main(prog_name="evalharness")
-    except KeyboardInterrupt:
-        click.echo("interrupted", err=True)
-        sys.exit(130)
+    sys.exit(run_guarded(cli, sys.argv[1:], "evalharness"))
+
+
+__all__ = ["RunFailed", "cli", "exit_codes", "main", "run_guarded"]

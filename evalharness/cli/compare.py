@@ -6,11 +6,11 @@ from pathlib import Path
 
 import click
 
-from evalharness.cli import EXIT_CODES
+from evalharness.cli import exit_codes
 from evalharness.cli.options import pairing_options
 
 
-@click.command(epilog=EXIT_CODES)
+@click.command(epilog=exit_codes(0, 2))
 @click.argument("baseline", type=click.Path(path_type=Path))
 @click.argument("others", nargs=-1, required=True, type=click.Path(path_type=Path))
 @pairing_options
@@ -26,7 +26,7 @@ from evalharness.cli.options import pairing_options
     "--output",
     type=click.Path(dir_okay=False, path_type=Path),
     default=None,
-    help="Write the report to this file instead of stdout.",
+    help="Write the report to this file instead of stdout (its directory is created).",
 )
 def compare(
     baseline: Path,
@@ -36,26 +36,32 @@ def compare(
     threshold: int,
     errors: str,
     allow_partial: bool,
+    labels: tuple[str, ...],
     fmt: str,
     output: Path | None,
 ) -> None:
-    """Compare runs trial by trial against BASELINE: per task and pooled ("Average") McNemar
-    tests with their method, success rates with Wilson intervals, the paired difference with
-    Tango's interval, Holm-adjusted p values across tasks, and clustered (per-episode) tests.
+    """Compare runs trial by trial against BASELINE: per task and pooled McNemar tests with
+    their method, success rates with Wilson intervals, the paired difference with Tango's
+    interval, Holm-adjusted p values across tasks, and clustered (per-episode) tests.
 
-    Runs must come from the same suite, seed and trial set (see --allow-partial).
+    Runs must come from the same suite, seed and trial set (see --allow-partial). Warnings
+    (incomplete runs, dropped trials, untested tasks) go to stderr and into the report.
     """
-    from evalharness.compare import compare_runs
+    from evalharness.compare import compare_runs, report_warnings
+    from evalharness.outputs import write_text
     from evalharness.record.reader import read_run
     from evalharness.report.compare import render_report
 
     base = read_run(baseline)
     report = compare_runs(
-        base, [read_run(p) for p in others], allow_partial, errors, method, threshold, alpha
+        base, [read_run(p) for p in others], allow_partial, errors, method, threshold, alpha, labels
     )
     text = render_report(report, fmt)
+    if output is not None:
+        write_text(output, text)
+    for warning in report_warnings(report):
+        click.echo(f"warning: {warning}", err=True)
     if output is None:
         click.echo(text, nl=not text.endswith("\n"))
     else:
-        output.write_text(text)
         click.echo(f"wrote {output}", err=True)

@@ -7,13 +7,26 @@ from pathlib import Path
 
 import click
 
-from evalharness.cli import EXIT_CODES
+from evalharness.cli import exit_codes
 from evalharness.cli.options import pairing_options
 
 
-@click.command(epilog=EXIT_CODES)
-@click.option("--baseline", required=True, type=click.Path(path_type=Path))
-@click.option("--candidate", required=True, type=click.Path(path_type=Path))
+@click.command(epilog=exit_codes(0, 1, 2))
+@click.argument("runs", nargs=-1, type=click.Path(path_type=Path), metavar="BASELINE CANDIDATE")
+@click.option(
+    "--baseline",
+    "baseline_opt",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="The baseline run file (same as the first argument).",
+)
+@click.option(
+    "--candidate",
+    "candidate_opt",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="The candidate run file (same as the second argument).",
+)
 @pairing_options
 @click.option(
     "--require",
@@ -29,45 +42,80 @@ from evalharness.cli.options import pairing_options
     help="Also fail on a significant regression in any task (Holm-adjusted).",
 )
 @click.option(
+    "--min-discordant",
+    type=click.IntRange(min=0),
+    default=0,
+    metavar="N",
+    help="Fail unless the pooled table has at least N discordant pairs.",
+)
+@click.option(
+    "--fail-underpowered",
+    is_flag=True,
+    help="Fail when the pooled test could not reject at --alpha whatever the outcome.",
+)
+@click.option(
     "--junit",
     type=click.Path(dir_okay=False, path_type=Path),
     default=None,
+    metavar="FILE",
     help="Write a JUnit XML report here.",
 )
-@click.pass_context
 def gate(
-    ctx: click.Context,
-    baseline: Path,
-    candidate: Path,
+    runs: tuple[Path, ...],
+    baseline_opt: Path | None,
+    candidate_opt: Path | None,
     alpha: float,
     method: str,
     threshold: int,
     errors: str,
     allow_partial: bool,
+    labels: tuple[str, ...],
     require: str,
     per_task: bool,
+    min_discordant: int,
+    fail_underpowered: bool,
     junit: Path | None,
-) -> None:
-    """Pass or fail a candidate against a baseline on paired trials (two-sided McNemar on the
-    pooled table). Exit 0 pass, 1 fail, 2 bad input. Writes a Markdown summary to
+) -> int:
+    """Pass or fail a CANDIDATE run against a BASELINE run on paired trials (two-sided McNemar
+    on the pooled table). Exit 0 pass, 1 fail, 2 bad input. Warns when runs are incomplete,
+    trials were dropped, or the test could not have rejected. Appends a Markdown summary to
     $GITHUB_STEP_SUMMARY when it is set."""
-    from evalharness.compare import compare_runs
+    from evalharness.compare import compare_runs, report_warnings
+    from evalharness.errors import EvalHarnessError
     from evalharness.gate import decide, junit_xml
+    from evalharness.outputs import write_text
     from evalharness.record.reader import read_run
     from evalharness.report.compare import render_markdown
 
-    base, cand = read_run(baseline), read_run(candidate)
-    report = compare_runs(base, [cand], allow_partial, errors, method, threshold, alpha)
-    decision = decide(report.comparisons[0], alpha, require, per_task)
+    given = [*runs, *(p for p in (baseline_opt, candidate_opt) if p is not None)]
+    if len(given) != 2 or (runs and (baseline_opt or candidate_opt)):
+        raise EvalHarnessError(
+            "gate takes two run files: BASELINE CANDIDATE (or --baseline A --candidate B)"
+        )
+    base, cand = read_run(given[0]), read_run(given[1])
+    report = compare_runs(base, [cand], allow_partial, errors, method, threshold, alpha, labels)
+    decision = decide(
+        report.comparisons[0],
+        alpha,
+        require,
+        per_task,
+        min_discordant,
+        fail_underpowered,
+        tuple(report_warnings(report)),
+    )
+    verdict = "passed" if decision.passed else "FAILED"
+    # Files first: a report that cannot be written is exit 2, never a verdict without it.
+    if junit is not None:
+        write_text(junit, junit_xml(decision), what="JUnit report")
+    summary_path = os.environ.get("GITHUB_STEP_SUMMARY")
+    if summary_path:
+        text = f"## evalharness gate: {verdict}\n\n{decision.summary}\n\n"
+        text += "".join(f"> **Warning:** {w}\n>\n" for w in decision.warnings)
+        text += ("\n" if decision.warnings else "") + render_markdown(report)
+        write_text(Path(summary_path), text, append=True, what="$GITHUB_STEP_SUMMARY")
     click.echo(decision.summary)
     for check in decision.checks[1:]:
         click.echo(f"  {'ok  ' if check.passed else 'FAIL'} {check.reason}")
-    if junit is not None:
-        junit.write_text(junit_xml(decision))
-    summary_path = os.environ.get("GITHUB_STEP_SUMMARY")
-    if summary_path:
-        with open(summary_path, "a", encoding="utf-8") as fh:
-            fh.write(f"## evalharness gate: {'passed' if decision.passed else 'FAILED'}\n\n")
-            fh.write(f"{decision.summary}\n\n")
-            fh.write(render_markdown(report))
-    ctx.exit(0 if decision.passed else 1)
+    for warning in decision.warnings:
+        click.echo(f"WARNING: {warning}")
+    return 0 if decision.passed else 1

@@ -7,8 +7,10 @@ from pathlib import Path
 
 import click
 
+from evalharness.cli import exit_codes
 
-@click.command("inspect")
+
+@click.command("inspect", epilog=exit_codes(0, 2))
 @click.argument("path", type=click.Path(path_type=Path))
 @click.option("--json", "as_json", is_flag=True, help="Print the run info and trials as JSON.")
 @click.option(
@@ -16,20 +18,24 @@ import click
     type=click.Path(dir_okay=False, path_type=Path),
     default=None,
     metavar="OUT",
-    help="Write a valid copy holding every recoverable trial to OUT.",
+    help="Write a valid copy holding every recoverable trial to OUT (its directory is created).",
 )
 def inspect_cmd(path: Path, as_json: bool, repair: Path | None) -> None:
-    """Show a run file: how it was made (policy, checkpoint, suite, seeds, versions), whether it
-    is complete (a truncated file shows its recoverable trials), and its per-task results."""
+    """Show a run file: how it was made (policy, checkpoint, suite, seeds, versions), whether
+    it was closed cleanly and holds every planned trial, its per-task results and a summary of
+    its errors."""
     from evalharness.errors import EvalHarnessError
+    from evalharness.outputs import ensure_dir
     from evalharness.record.reader import read_run
     from evalharness.record.writer import copy_run
     from evalharness.report.summary import frame_outcomes, render_summary, summarize
+    from evalharness.runner import error_groups, format_error_groups
 
     run = read_run(path)
     if repair is not None:
         if repair.exists():
             raise EvalHarnessError(f"{repair} already exists; choose another output path")
+        ensure_dir(repair.parent)
         copy_run(run, repair).close()
         click.echo(f"wrote {repair}: {len(run.records)} trials recovered from {path}")
         return
@@ -39,6 +45,8 @@ def inspect_cmd(path: Path, as_json: bool, repair: Path | None) -> None:
                 {
                     "info": run.info,
                     "complete": run.complete,
+                    "planned": run.planned,
+                    "missing": run.missing,
                     "problem": run.problem,
                     "trials": list(run.records),
                 },
@@ -48,13 +56,14 @@ def inspect_cmd(path: Path, as_json: bool, repair: Path | None) -> None:
         return
     info = run.info
     pol, suite = info["policy"], info["suite"]
-    planned = suite.get("n_trials")
-    state = "complete" if run.complete else "INCOMPLETE: " + (run.problem or "no footer")
+    hint = ""
+    if not run.complete:
+        hint = " (all recoverable; `--repair OUT` writes a valid copy)"
+    elif run.missing:
+        hint = " (rerun the command with --resume to record the missing ones)"
     lines = [
         f"run file:   {path}",
-        f"state:      {state}",
-        f"trials:     {len(run.trials)} recorded of {planned} planned"
-        + ("" if run.complete else " (all recoverable; `--repair OUT` writes a valid copy)"),
+        f"state:      {run.state()}{hint}",
         f"policy:     {pol['spec']} {json.dumps(pol['args']) if pol['args'] else ''}".rstrip(),
         f"checkpoint: {pol['checkpoint'] or '-'}"
         + (f" ({pol['checkpoint_digest'][:19]})" if pol.get("checkpoint_digest") else ""),
@@ -66,7 +75,12 @@ def inspect_cmd(path: Path, as_json: bool, repair: Path | None) -> None:
         f"command:    {info['command']}",
         f"started:    {info['started_at']} on {info['host']}",
     ]
+    for resume in info.get("resumes", []):
+        retried = f", {resume['retried']} retried" if resume.get("retried") else ""
+        lines.append(f"resumed:    {resume['started_at']}: {resume['recovered']} kept{retried}")
     click.echo("\n".join(lines))
     if len(run.trials):
         click.echo()
         click.echo(render_summary(summarize(frame_outcomes(run.trials), suite.get("tasks", []))))
+        for line in format_error_groups(error_groups(run.records)):
+            click.echo(line)

@@ -6,13 +6,31 @@ import importlib.util
 
 import click
 
+from evalharness.cli import exit_codes
 
-@click.command()
-def suites() -> None:
-    """List the built-in suites (scenario files) and the suite adapters."""
+
+@click.command(epilog=exit_codes(0, 2))
+@click.option(
+    "--tasks",
+    "suite",
+    default=None,
+    metavar="NAME|FILE",
+    help="List the tasks of this suite (a built-in name or a scenario .toml file).",
+)
+def suites(suite: str | None) -> None:
+    """List the built-in suites (scenario files) and the suite adapters, or the tasks of one
+    suite."""
     from evalharness.report.tables import render
-    from evalharness.scenarios import builtin_scenarios, parse_scenario
+    from evalharness.scenarios import builtin_scenarios, load_scenario, parse_scenario
     from evalharness.suites import ADAPTERS
+
+    if suite is not None:
+        sc = load_scenario(suite)
+        click.echo(f"{sc.name} (adapter {sc.adapter}, seed {sc.seed}, {sc.n_trials} trials)")
+        rows = [[t.name, t.episodes, t.trials, t.horizon, t.instruction or "-"] for t in sc.tasks]
+        headers = ["task", "episodes", "trials", "horizon", "instruction"]
+        click.echo(render(headers, rows, align="lrrrl"))
+        return
 
     rows = []
     for name, text in builtin_scenarios().items():
@@ -30,7 +48,7 @@ def suites() -> None:
     click.echo(render(["adapter", "status", "benchmark"], rows, align="lll"))
 
 
-@click.command()
+@click.command(epilog=exit_codes(0))
 def policies() -> None:
     """List the installed policy plugins (entry-point group evalharness.policies)."""
     from evalharness.policies.loader import list_plugins

@@ -1,4 +1,11 @@
-"""Options shared by `compare` and `gate`."""
+"""Options shared by several commands: one name for one idea across the command line.
+
+`-o/--output` names a file a command writes, `--out-dir` a directory; `--policy`,
+`--policy-arg`, `--suite`, `--tasks`, `--episodes`, `--seed` mean the same in `run`, `sweep` and
+`variance`, and so do the execution options (`--workers`, `--trial-timeout`, `--max-errors`,
+`--quiet`, `--force`). Numeric options are range-checked by click, with the option's name in
+the message.
+"""
 
 from __future__ import annotations
 
@@ -9,13 +16,90 @@ import click
 
 METHODS = ("auto", "exact", "yates", "chi2", "midp")
 
+Decorator = Callable[[Callable[..., Any]], Callable[..., Any]]
 
-def pairing_options(func: Callable[..., Any]) -> Callable[..., Any]:
-    """--alpha, --method, --threshold, --errors, --allow-partial."""
-    decorators = [
+PROBABILITY = click.FloatRange(0, 1, min_open=True, max_open=True)
+
+
+def _stack(decorators: list[Decorator]) -> Decorator:
+    def apply(func: Callable[..., Any]) -> Callable[..., Any]:
+        for decorator in reversed(decorators):
+            func = decorator(func)
+        return func
+
+    return apply
+
+
+policy_options = _stack(
+    [
         click.option(
-            "--alpha", type=float, default=0.05, show_default=True, help="Significance level."
+            "--policy",
+            "policy_spec",
+            required=True,
+            metavar="SPEC",
+            help="plugin:NAME, package.module:attr or path/file.py:attr.",
         ),
+        click.option(
+            "--policy-arg",
+            "policy_args",
+            multiple=True,
+            metavar="KEY=VALUE",
+            help='Argument for the policy factory (repeatable; typed: 1, 0.5, true, "text").',
+        ),
+    ]
+)
+
+suite_options = _stack(
+    [
+        click.option(
+            "--suite",
+            required=True,
+            metavar="NAME|FILE",
+            help="A built-in suite name (see `evalharness suites`) or a scenario .toml file.",
+        ),
+        click.option("--tasks", default=None, metavar="A,B", help="Run only these tasks."),
+        click.option(
+            "--episodes",
+            type=click.IntRange(min=1),
+            default=None,
+            help="Override episodes (scenes) per task.",
+        ),
+        click.option(
+            "--seed", type=click.IntRange(min=0), default=None, help="Override the master seed."
+        ),
+    ]
+)
+
+execution_options = _stack(
+    [
+        click.option(
+            "--workers",
+            type=click.IntRange(min=1),
+            default=None,
+            help="Worker processes (default: number of cores).",
+        ),
+        click.option(
+            "--trial-timeout",
+            type=click.FloatRange(min=0, min_open=True),
+            default=None,
+            metavar="SECONDS",
+            help="Record a trial that runs longer as 'timeout'.",
+        ),
+        click.option(
+            "--max-errors",
+            type=click.IntRange(min=0),
+            default=None,
+            metavar="N",
+            help="Stop (exit 3) once more than N trials of this session failed with error/timeout.",
+        ),
+        click.option("--quiet", is_flag=True, help="No progress output."),
+        click.option("--force", is_flag=True, help="Replace existing run files."),
+    ]
+)
+
+pairing_options = _stack(
+    [
+        click.option("--alpha", type=PROBABILITY, default=0.05, show_default=True),
         click.option(
             "--method",
             type=click.Choice(METHODS),
@@ -43,7 +127,38 @@ def pairing_options(func: Callable[..., Any]) -> Callable[..., Any]:
             is_flag=True,
             help="Pair only the trial keys both runs have (reports how many dropped).",
         ),
+        click.option(
+            "--label",
+            "labels",
+            multiple=True,
+            metavar="NAME",
+            help="Name of a run in the output, in argument order (baseline first; repeatable;"
+            " default: the file name, with its directory when names collide).",
+        ),
     ]
-    for decorator in reversed(decorators):
-        func = decorator(func)
-    return func
+)
+
+
+def split_tasks(value: str | None) -> list[str] | None:
+    """`--tasks a,b` -> ['a', 'b']; None when not given; an empty list is an error."""
+    from evalharness.errors import EvalHarnessError
+
+    if value is None:
+        return None
+    tasks = [t.strip() for t in value.split(",") if t.strip()]
+    if not tasks:
+        raise EvalHarnessError(f"--tasks names no task: {value!r} (leave it out to run them all)")
+    return tasks
+
+
+def split_ints(value: str, option: str) -> list[int]:
+    """`--epochs 1,5,10` -> [1, 5, 10]; positive integers only."""
+    from evalharness.errors import EvalHarnessError
+
+    try:
+        out = [int(v) for v in value.split(",") if v.strip()]
+    except ValueError:
+        raise EvalHarnessError(f"{option} must be comma-separated integers: {value!r}") from None
+    if not out or min(out) < 1:
+        raise EvalHarnessError(f"{option} must list positive integers: {value!r}")
+    return out

@@ -4,15 +4,17 @@ from __future__ import annotations
 
 import click
 
-from evalharness.cli import EXIT_CODES
-from evalharness.cli.options import METHODS
+from evalharness.cli import exit_codes
+from evalharness.cli.options import METHODS, PROBABILITY
+
+_RATE = click.FloatRange(0, 1)
 
 
-@click.command(epilog=EXIT_CODES)
-@click.option("--p10", type=float, required=True, help="P(only the baseline succeeds).")
-@click.option("--p01", type=float, required=True, help="P(only the candidate succeeds).")
-@click.option("--alpha", type=float, default=0.05, show_default=True)
-@click.option("--power", type=float, default=0.8, show_default=True)
+@click.command(epilog=exit_codes(0, 2))
+@click.option("--p10", type=_RATE, required=True, help="P(only the baseline succeeds).")
+@click.option("--p01", type=_RATE, required=True, help="P(only the candidate succeeds).")
+@click.option("--alpha", type=PROBABILITY, default=0.05, show_default=True)
+@click.option("--power", type=PROBABILITY, default=0.8, show_default=True)
 @click.option("--method", type=click.Choice(METHODS), default="auto", show_default=True)
 def plan(p10: float, p01: float, alpha: float, power: float, method: str) -> None:
     """Pairs needed to detect delta = p10 - p01 with discordance psi = p10 + p01: Connor's

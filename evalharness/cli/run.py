@@ -3,85 +3,28 @@
 from __future__ import annotations
 
 import shlex
-import signal
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import click
 
-from evalharness.cli import EXIT_CODES
+from evalharness.cli import exit_codes
+from evalharness.cli.options import execution_options, policy_options, split_tasks, suite_options
+
+if TYPE_CHECKING:
+    from evalharness.runner import RunConfig
 
 
-def _split_tasks(value: str | None) -> list[str] | None:
-    if value is None:
-        return None
-    return [t.strip() for t in value.split(",") if t.strip()]
+def describe_policy(spec: str, args: dict[str, Any], checkpoint: str | None) -> str:
+    """`plugin:oracle {noise_std=0.5} @ ckpt.pt`: the policy as the headers show it."""
+    text = spec
+    if args:
+        text += " {" + ", ".join(f"{k}={v!r}" for k, v in args.items()) + "}"
+    return text + (f" @ {checkpoint}" if checkpoint else "")
 
 
-@click.command(epilog=EXIT_CODES)
-@click.option(
-    "--policy",
-    "policy_spec",
-    required=True,
-    metavar="SPEC",
-    help="plugin:NAME, package.module:attr or path/file.py:attr.",
-)
-@click.option(
-    "--policy-arg",
-    "policy_args",
-    multiple=True,
-    metavar="KEY=VALUE",
-    help='Argument for the policy factory (typed: 1, 0.5, true, "text").',
-)
-@click.option(
-    "--checkpoint",
-    type=str,
-    default=None,
-    metavar="PATH",
-    help="Checkpoint file or directory handed to the policy factory.",
-)
-@click.option(
-    "--suite",
-    required=True,
-    metavar="NAME|FILE",
-    help="A built-in suite name (see `evalharness suites`) or a scenario .toml file.",
-)
-@click.option("--tasks", default=None, metavar="A,B", help="Run only these tasks.")
-@click.option("--episodes", type=int, default=None, help="Override episodes (scenes) per task.")
-@click.option("--trials", type=int, default=None, help="Override trials per episode.")
-@click.option("--seed", type=int, default=None, help="Override the master seed.")
-@click.option(
-    "--workers", type=int, default=None, help="Worker processes (default: number of cores)."
-)
-@click.option(
-    "--trial-timeout",
-    type=float,
-    default=None,
-    metavar="SECONDS",
-    help="Record a trial that runs longer as 'timeout'.",
-)
-@click.option(
-    "--out",
-    type=click.Path(dir_okay=False, path_type=Path),
-    default=None,
-    help="Run file to write (default: runs/<suite>-<policy>-seed<seed>.mcap).",
-)
-@click.option("--force", is_flag=True, help="Replace an existing output file.")
-@click.option(
-    "--resume",
-    is_flag=True,
-    help="Continue an interrupted run file: keep its trials, run only the missing ones. "
-    "Refused if the settings differ.",
-)
-@click.option(
-    "--max-errors",
-    type=int,
-    default=None,
-    metavar="N",
-    help="Stop (exit 3) once more than N trials of this session failed with error/timeout.",
-)
-@click.option("--quiet", is_flag=True, help="No progress bar.")
-def run(
+def make_config(
     policy_spec: str,
     policy_args: tuple[str, ...],
     checkpoint: str | None,
@@ -90,13 +33,79 @@ def run(
     episodes: int | None,
     trials: int | None,
     seed: int | None,
+    out: Path | None,
+    **settings: Any,
+) -> RunConfig:
+    """Parse the options `run`, `sweep` and `variance` share into a RunConfig."""
+    from evalharness.policies.loader import parse_policy_args
+    from evalharness.runner import RunConfig, default_out
+    from evalharness.scenarios import load_scenario
+
+    scenario = load_scenario(suite).narrow(split_tasks(tasks), episodes, trials, seed)
+    args = parse_policy_args(policy_args)
+    return RunConfig(
+        policy=policy_spec,
+        policy_args=args,
+        checkpoint=checkpoint,
+        scenario=scenario,
+        out=out or default_out(policy_spec, scenario, checkpoint, args),
+        command=shlex.join(["evalharness", *sys.argv[1:]]),
+        **settings,
+    )
+
+
+@click.command(epilog=exit_codes(0, 2, 3, 130))
+@policy_options
+@click.option(
+    "--checkpoint",
+    type=str,
+    default=None,
+    metavar="PATH",
+    help="Checkpoint file or directory handed to the policy factory.",
+)
+@suite_options
+@click.option(
+    "--trials", type=click.IntRange(min=1), default=None, help="Override trials per episode."
+)
+@execution_options
+@click.option(
+    "-o",
+    "--output",
+    "--out",
+    "out",
+    type=click.Path(dir_okay=False, path_type=Path),
+    default=None,
+    help="Run file to write (default: runs/<suite>-<policy>[-<checkpoint>][-args<digest>]"
+    "-seed<seed>.mcap).",
+)
+@click.option(
+    "--resume",
+    is_flag=True,
+    help="Continue an interrupted run file: keep its trials, run only the missing ones. "
+    "Refused if the settings or the policy's code differ.",
+)
+@click.option(
+    "--retry-errors",
+    is_flag=True,
+    help="With --resume: also run again the trials recorded as error/timeout.",
+)
+def run(
+    policy_spec: str,
+    policy_args: tuple[str, ...],
+    checkpoint: str | None,
+    suite: str,
+    tasks: str | None,
+    episodes: int | None,
+    seed: int | None,
+    trials: int | None,
     workers: int | None,
     trial_timeout: float | None,
-    out: Path | None,
-    force: bool,
-    resume: bool,
     max_errors: int | None,
     quiet: bool,
+    force: bool,
+    out: Path | None,
+    resume: bool,
+    retry_errors: bool,
 ) -> None:
     """Evaluate a policy on a suite: run every planned trial, record each to an MCAP run file,
     and print per-task success rates with Wilson 95% intervals.
@@ -105,82 +114,69 @@ def run(
     Example:
       evalharness run --policy plugin:oracle --suite metaworld-mt10 --episodes 2 --trials 3
     """
-    from evalharness.errors import EvalHarnessError
-    from evalharness.policies.loader import parse_policy_args
     from evalharness.report.summary import render_summary, summarize
-    from evalharness.runner import RunConfig, RunInterrupted, default_out, execute, prepare
-    from evalharness.scenarios import load_scenario
+    from evalharness.runner import check_usable, error_groups, execute, format_error_groups, prepare
 
-    if workers is not None and workers < 1:
-        raise EvalHarnessError(f"--workers must be >= 1, got {workers}")
-    if trial_timeout is not None and trial_timeout <= 0:
-        raise EvalHarnessError(f"--trial-timeout must be > 0, got {trial_timeout}")
-    scenario = load_scenario(suite).narrow(_split_tasks(tasks), episodes, trials, seed)
-    cfg = RunConfig(
-        policy=policy_spec,
-        policy_args=parse_policy_args(policy_args),
-        checkpoint=checkpoint,
-        scenario=scenario,
-        out=out or default_out(policy_spec, scenario),
+    cfg = make_config(
+        policy_spec,
+        policy_args,
+        checkpoint,
+        suite,
+        tasks,
+        episodes,
+        trials,
+        seed,
+        out,
         workers=workers,
         trial_timeout=trial_timeout,
         force=force,
         resume=resume,
+        retry_errors=retry_errors,
         max_errors=max_errors,
-        command=shlex.join(["evalharness", *sys.argv[1:]]),
     )
-    if force and resume:
-        raise EvalHarnessError("--force and --resume exclude each other")
     prepared = prepare(cfg)
-    earlier = [
-        (r["key"]["task"], r["status"], r["success"])
-        for r in (prepared.previous.records if prepared.previous else ())
-    ]
+    earlier = list(prepared.previous.records if prepared.previous else ())
     if prepared.previous is not None:
+        retried = prepared.info["resumes"][-1]["retried"]
         click.echo(
-            f"resuming {cfg.out}: {len(earlier)} trials recovered, {len(prepared.trials)} to run",
+            f"resuming {cfg.out}: {len(earlier)} trials recovered"
+            + (f" ({retried} error/timeout trials to retry)" if retry_errors else "")
+            + f", {len(prepared.trials)} to run",
             err=True,
         )
     progress = _Progress(prepared.planned, initial=earlier, disable=quiet)
-    previous_handler = signal.signal(signal.SIGTERM, _raise_interrupt)
     try:
         records = execute(prepared, on_record=progress.update)
-    except RunInterrupted as exc:
-        progress.close()
-        command = cfg.command if "--resume" in cfg.command else f"{cfg.command} --resume"
-        click.echo(f"{exc}; resume with:\n  {command}", err=True)
-        raise SystemExit(130) from None
     finally:
-        signal.signal(signal.SIGTERM, previous_handler)
         progress.close()
+    everything = [*earlier, *(r.to_json() for r in records)]
+    scenario = cfg.scenario
     click.echo(
-        f"{scenario.name}: {policy_spec}"
-        + (f" @ {checkpoint}" if checkpoint else "")
-        + f", seed {scenario.seed}"
+        f"{scenario.name}: {describe_policy(policy_spec, dict(cfg.policy_args), checkpoint)},"
+        f" seed {scenario.seed}"
     )
     click.echo(
         render_summary(
             summarize(
-                [*earlier, *((r.key.task, r.status, r.success) for r in records)],
+                [(r["key"]["task"], r["status"], r["success"]) for r in everything],
                 scenario.task_names,
             )
         )
     )
-    click.echo(f"run file: {cfg.out} ({len(earlier) + len(records)} trials)")
-
-
-def _raise_interrupt(signum: int, frame: object) -> None:
-    raise KeyboardInterrupt
+    for line in format_error_groups(error_groups(everything)):
+        click.echo(line)
+    click.echo(f"run file: {cfg.out} ({len(everything)} trials)")
+    check_usable(everything, cfg.out, details=False)
 
 
 class _Progress:
     """done/total, running success rate and ETA on stderr."""
 
-    def __init__(self, total: int, initial: list[tuple[str, str, bool]], disable: bool) -> None:
+    def __init__(self, total: int, initial: list[dict[str, Any]], disable: bool) -> None:
         from tqdm import tqdm
 
         self.done = len(initial)
-        self.successes = sum(bool(s) for _, _, s in initial)
+        self.successes = sum(bool(r["success"]) for r in initial)
         self.bar = tqdm(
             total=total,
             initial=self.done,

@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import click
 
-from evalharness.cli import EXIT_CODES
+from evalharness.cli import exit_codes
+from evalharness.cli.options import split_ints, split_tasks
 
 
-@click.command(epilog=EXIT_CODES)
+@click.command(epilog=exit_codes(0, 2, 130))
 @click.option(
     "--policy",
     "variant",
@@ -16,11 +17,13 @@ from evalharness.cli import EXIT_CODES
 )
 @click.option("--tasks", required=True, metavar="A,B", help="Meta-World tasks to learn.")
 @click.option(
+    "--out-dir",
     "--out",
     "out_dir",
     default="ckpts",
     show_default=True,
-    help="Checkpoints go to OUT/<policy>/epoch_<N>.pt",
+    type=click.Path(file_okay=False),
+    help="Checkpoints go to OUT_DIR/<policy>/epoch_<N>.pt",
 )
 @click.option(
     "--epochs",
@@ -36,9 +39,12 @@ from evalharness.cli import EXIT_CODES
     help="Expert demonstrations per task.",
 )
 @click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True)
-def train(variant: str, tasks: str, out_dir: str, epochs: str, demos: int, seed: int) -> None:
+@click.option("--force", is_flag=True, help="Replace an earlier training in OUT_DIR/<policy>.")
+def train(
+    variant: str, tasks: str, out_dir: str, epochs: str, demos: int, seed: int, force: bool
+) -> None:
     """Train a reference flow-matching policy on scripted-expert demonstrations (CPU) and save
-    checkpoints at the listed epochs."""
+    checkpoints at the listed epochs. The same arguments give the same checkpoints."""
     from evalharness.errors import EvalHarnessError
     from evalharness.policies.learned import torch_missing
 
@@ -48,20 +54,14 @@ def train(variant: str, tasks: str, out_dir: str, epochs: str, demos: int, seed:
     from evalharness.policies.learned.train import TrainConfig
     from evalharness.policies.learned.train import train as run_training
 
-    try:
-        epoch_list = tuple(int(e) for e in epochs.split(",") if e.strip())
-    except ValueError:
-        raise EvalHarnessError(
-            f"--epochs must be a comma-separated list of integers: {epochs!r}"
-        ) from None
-    task_list = tuple(t.strip() for t in tasks.split(",") if t.strip())
     cfg = TrainConfig(
         variant=variant,
-        tasks=task_list,
+        tasks=tuple(split_tasks(tasks) or ()),
         out_dir=out_dir,
-        epochs=epoch_list,
+        epochs=tuple(split_ints(epochs, "--epochs")),
         demos_per_task=demos,
         seed=seed,
+        force=force,
     )
     run_training(cfg, log=lambda line: click.echo(line, err=True))
 
@@ -69,6 +69,6 @@ def train(variant: str, tasks: str, out_dir: str, epochs: str, demos: int, seed:
 def main() -> None:
     import sys
 
-    from evalharness.cli import cli
+    from evalharness.cli import run_guarded
 
-    cli.main(["train", *sys.argv[1:]], prog_name="evalharness-train")
+    sys.exit(run_guarded(train, sys.argv[1:], "evalharness-train"))

@@ -66,6 +66,9 @@ class Policy(Protocol):
 
     Optional: ``trial_metrics() -> dict[str, float]``, called at the end of every trial; its
     values are recorded in the trial's ``metrics`` (e.g. a geometry-reconstruction error).
+    Optional: ``validate(adapter: str, tasks: tuple[str, ...]) -> None``, called once before
+    any trial runs; raise (any exception; its message is shown) to refuse a suite or tasks the
+    policy cannot act in: the run then exits 2 with that one line and records nothing.
     """
 
     def reset(self, ctx: TrialContext) -> None: ...

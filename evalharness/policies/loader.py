@@ -3,7 +3,9 @@
 Specs:
 * ``plugin:NAME`` -> entry point NAME in group ``evalharness.policies`` (built-ins included);
 * ``package.module:attr`` -> an importable attribute;
-* ``path/to/file.py:attr`` -> an attribute of a Python file that is not packaged.
+* ``path/to/file.py:attr`` -> an attribute of a Python file that is not packaged. The file's
+  directory is put first on ``sys.path`` (as ``python path/to/file.py`` does), so the file can
+  import the modules next to it, at import time and later; worker processes do the same.
 
 A plugin that fails to import is reported as broken with its error; it never breaks the CLI.
 """
@@ -71,6 +73,9 @@ def _load_file_attr(path_text: str, attr: str) -> Any:
         raise EvalHarnessError(f"cannot import policy file {path_text}")
     module = importlib.util.module_from_spec(spec)
     sys.modules[module_name] = module
+    directory = str(path.resolve().parent)
+    if directory not in sys.path:
+        sys.path.insert(0, directory)
     try:
         spec.loader.exec_module(module)
     except Exception as exc:
@@ -141,6 +146,64 @@ def policy_modules(spec: str) -> list[str]:
     ep = _entry_points().get(spec.removeprefix("plugin:"))
     module = ep.value.partition(":")[0] if ep is not None else ""
     return [module] if module.startswith("evalharness.") else []
+
+
+FRAMEWORKS = ("torch", "jax", "jaxlib", "scipy", "statsmodels")
+
+
+def _file_sha256(path: Path) -> str:
+    return "sha256:" + hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _distribution_of(module: str) -> tuple[str | None, str | None]:
+    """The installed distribution that provides top-level package `module`, and its version."""
+    from importlib.metadata import packages_distributions, version
+
+    dists = packages_distributions().get(module.partition(".")[0], [])
+    if not dists:
+        return None, None
+    return dists[0], version(dists[0])
+
+
+def code_identity(spec: str) -> dict[str, Any]:
+    """What identifies the code behind a policy spec, recorded in the run info so that
+    `--resume` refuses a changed policy: a ``path/file.py`` plugin's SHA-256; an entry-point
+    plugin's distribution and version; a module's distribution and version (and its file's
+    SHA-256 when it is not in an installed distribution); plus the versions of the numerical
+    frameworks that are installed (torch, jax, jaxlib, scipy, statsmodels). Never imports the
+    policy."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    identity: dict[str, Any] = {}
+    if spec.startswith("plugin:"):
+        ep = _entry_points().get(spec.removeprefix("plugin:"))
+        if ep is not None:
+            identity["entry_point"] = ep.value
+            if ep.dist is not None:
+                identity["distribution"] = ep.dist.name
+                identity["version"] = ep.dist.version
+    else:
+        target = spec.rpartition(":")[0]
+        if target.endswith(".py") or "/" in target:
+            path = Path(target)
+            identity["file"] = path.name
+            identity["sha256"] = _file_sha256(path) if path.is_file() else None
+        else:
+            dist, ver = _distribution_of(target)
+            identity.update(module=target, distribution=dist, version=ver)
+            if dist is None or dist == "evalharness":
+                found = importlib.util.find_spec(target)
+                origin = getattr(found, "origin", None)
+                if origin and Path(origin).is_file():
+                    identity["sha256"] = _file_sha256(Path(origin))
+    frameworks = {}
+    for name in FRAMEWORKS:
+        try:
+            frameworks[name] = version(name)
+        except PackageNotFoundError:
+            continue
+    identity["frameworks"] = frameworks
+    return identity
 
 
 def parse_policy_args(pairs: tuple[str, ...] | list[str]) -> dict[str, Any]:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -68,10 +69,30 @@ class Run:
     problem: str | None = None
     records: tuple[dict[str, Any], ...] = ()
     log_times: tuple[int, ...] = ()
+    name: str | None = None  # the label reports use (compare --label); default: the file stem
 
     @property
     def label(self) -> str:
-        return self.path.stem
+        return self.name or self.path.stem
+
+    @property
+    def planned(self) -> int:
+        """Trials the run's scenario plans (its manifest)."""
+        return int(self.info["suite"].get("n_trials", len(self.trials)))
+
+    @property
+    def missing(self) -> int:
+        """Planned trials not recorded (an interrupted or stopped run, resumable)."""
+        return max(0, self.planned - len(self.trials))
+
+    def state(self) -> str:
+        """How complete the file is, in words: closed cleanly or not, all trials or not."""
+        recorded = f"{len(self.trials)} recorded of {self.planned} planned trials"
+        if not self.complete:
+            return f"INCOMPLETE FILE ({self.problem or 'no footer'}): {recorded}"
+        if self.missing:
+            return f"closed cleanly, but INCOMPLETE RUN: {recorded} ({self.missing} missing)"
+        return f"complete: closed cleanly, {recorded}"
 
 
 def _decode_info(metadata: dict[str, str], where: str) -> dict[str, Any]:
@@ -184,7 +205,7 @@ def _checked_attachments(
     return text, manifest
 
 
-def trial_key_string(data: dict[str, Any]) -> str:
+def trial_key_string(data: Mapping[str, Any]) -> str:
     """The key of a decoded trial message (see scenarios.key_string)."""
     k = data["key"]
     return key_string(

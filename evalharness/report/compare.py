@@ -11,7 +11,7 @@ from typing import Any
 
 from evalharness.compare import CompareReport, Comparison, StageRow, TableResult
 from evalharness.record.reader import Run
-from evalharness.report.tables import pct, render
+from evalharness.report.tables import md_table, pct, render
 
 FORMATS = ("table", "md", "latex", "csv", "json", "html")
 
@@ -28,8 +28,13 @@ def _ci(low: float, high: float, scale: float = 100) -> str:
 
 def _describe_run(run: Run) -> str:
     pol = run.info["policy"]
+    args = pol.get("args") or {}
+    spec = pol["spec"] + (
+        " {" + ", ".join(f"{k}={v!r}" for k, v in args.items()) + "}" if args else ""
+    )
     ck = f" @ {pol['checkpoint']}" if pol.get("checkpoint") else ""
-    return f"{run.label} ({pol['spec']}{ck}, {len(run.trials)} trials)"
+    state = "" if run.complete and not run.missing else f"; {run.state()}"
+    return f"{run.label} ({spec}{ck}, {len(run.trials)} trials{state})"
 
 
 def _notes(c: Comparison) -> list[str]:
@@ -41,6 +46,10 @@ def _notes(c: Comparison) -> list[str]:
         f"errors/timeouts: {p.errors_base} baseline, {p.errors_other} other"
         + (f" ({p.excluded} pairs excluded)" if p.excluded else " (counted as failures)")
     )
+    notes += [
+        f"NOT TESTED: task {task}: all its {n} pairs excluded (error/timeout on a side)"
+        for task, n in p.vanished
+    ]
     return notes
 
 
@@ -84,9 +93,26 @@ def _row(t: TableResult, star: float) -> list[str]:
 
 def _stage_table(rows: Sequence[StageRow]) -> tuple[list[str], list[list[str]]]:
     names = [name for name, _ in rows[0].stages]
-    headers = ["run", "n", *[f"{n} | prev" if i else n for i, n in enumerate(names)], "overall"]
-    body = [[r.run, str(r.n), *[pct(v) for _, v in r.stages], pct(r.overall)] for r in rows]
+    headers = [
+        "run",
+        "n",
+        *[f"{n} | {names[i - 1]}" if i else n for i, n in enumerate(names)],
+        "overall (product)",
+        "success",
+    ]
+    body = [
+        [r.run, str(r.n), *[pct(v) for _, v in r.stages], pct(r.overall), pct(r.success)]
+        for r in rows
+    ]
     return headers, body
+
+
+STAGE_NOTE = (
+    "each stage rate is conditional on the previous stage (x | y: P(x given y)); n: the paired"
+    " trials that report every stage flag (tasks without one of the flags are left out);"
+    " overall = the product of the chain = trials that reached every stage and succeeded / n;"
+    " success: all successes of the same n trials, including any that skipped a flag."
+)
 
 
 def render_text(report: CompareReport) -> str:
@@ -106,30 +132,27 @@ def render_text(report: CompareReport) -> str:
         headers, body = _stage_table(report.stages)
         out += [
             "",
-            "stages (each conditional on the previous one):",
+            "stages:",
             render(headers, body, align="l" + "r" * (len(headers) - 1)),
+            STAGE_NOTE,
         ]
     return "\n".join(out)
-
-
-def _md_table(headers: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
-    lines = ["| " + " | ".join(headers) + " |", "|" + "---|" * len(headers)]
-    lines += ["| " + " | ".join(r) + " |" for r in rows]
-    return "\n".join(lines)
 
 
 def render_markdown(report: CompareReport) -> str:
     out = [f"**Baseline:** {_describe_run(report.baseline)}"]
     for run, c in zip(report.others, report.comparisons, strict=True):
         out += ["", f"### {_describe_run(run)}", "", *(f"- {n}" for n in _notes(c)), ""]
-        out.append(_md_table(_HEADERS, [_row(t, report.alpha) for t in [*c.tasks, c.pooled]]))
+        out.append(md_table(_HEADERS, [_row(t, report.alpha) for t in [*c.tasks, c.pooled]]))
     if report.stages:
         headers, body = _stage_table(report.stages)
         out += [
             "",
-            "**Stages** (each conditional on the previous one)",
+            "**Stages**",
             "",
-            _md_table(headers, body),
+            md_table(headers, body),
+            "",
+            STAGE_NOTE[0].upper() + STAGE_NOTE[1:],
         ]
     return "\n".join(out) + "\n"
 
@@ -162,8 +185,9 @@ def render_html(report: CompareReport) -> str:
         parts.append(_html_table(_HEADERS, [_row(t, report.alpha) for t in [*c.tasks, c.pooled]]))
     if report.stages:
         headers, body = _stage_table(report.stages)
-        parts.append("<p><b>Stages</b> (each conditional on the previous one)</p>")
+        parts.append("<p><b>Stages</b></p>")
         parts.append(_html_table(headers, body))
+        parts.append(f"<p>{escape(STAGE_NOTE[0].upper() + STAGE_NOTE[1:])}</p>")
     return "\n".join([*parts, "</body></html>", ""])
 
 
@@ -180,12 +204,10 @@ def _latex_escape(text: str) -> str:
 
 
 def render_latex(report: CompareReport) -> str:
-    """Runs as rows, tasks (+ Average) as columns, success rates in %; per column the best
+    """Runs as rows, tasks (+ the pooled rate) as columns, success rates in %; per column the best
     value in bold and the second best underlined; McNemar p values against the baseline in
     small type under each non-baseline value."""
-    tasks = (
-        [t.task for t in report.comparisons[0].tasks] + ["Average"] if report.comparisons else []
-    )
+    tasks = [t.task for t in report.comparisons[0].tasks] + ["Pooled"] if report.comparisons else []
     runs = [report.baseline, *report.others]
     rates: list[list[float]] = []
     pvals: list[list[float | None]] = []
@@ -318,7 +340,13 @@ def report_json(report: CompareReport) -> dict[str, Any]:
                 for run, c in zip(report.others, report.comparisons, strict=True)
             ],
             "stages": [
-                {"run": s.run, "n": s.n, "conditional": dict(s.stages), "overall": s.overall}
+                {
+                    "run": s.run,
+                    "n": s.n,
+                    "conditional": dict(s.stages),
+                    "overall": s.overall,
+                    "success": s.success,
+                }
                 for s in report.stages
             ],
         }

@@ -6,9 +6,15 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from evalharness.report.tables import pct, render
+from evalharness.report.summary import POOLED, TASK_MEAN
+from evalharness.report.tables import md_table, pct, render
 from evalharness.sweep import SweepResult
 from evalharness.variance import VarianceRow
+
+
+def require_plotting() -> None:
+    """EvalHarnessError (exit 2) now if the plots cannot be drawn at the end of a study."""
+    _pyplot()
 
 
 def _pyplot() -> Any:
@@ -49,18 +55,17 @@ def sweep_markdown(result: SweepResult, command: str) -> str:
         "Success rate (%) per epoch and task; the last row re-evaluates the selected checkpoint on"
         " a held-out master seed.",
         "",
-        "| " + " | ".join(headers) + " |",
-        "|" + "---|" * len(headers),
-        *("| " + " | ".join(row) + " |" for row in body),
+        md_table(headers, body),
         "",
-        f"Best checkpoint overall: epoch {result.best_epoch}. Best per task: "
+        f"Best checkpoint overall: epoch {result.best_epoch}, selected by the pooled success"
+        " rate over all trials of the sweep (ties: the earliest epoch). Best per task: "
         + ", ".join(f"{t}: {e}" for t, e in result.best_per_task.items())
         + ".",
         "",
         f"Sweep estimate (best of {len(result.points)}, optimistic by selection):"
-        f" {pct(best.rate())}% [{pct(best.rows[-1].low)}, {pct(best.rows[-1].high)}]."
+        f" {pct(best.rate())}% [{pct(best.pooled.low)}, {pct(best.pooled.high)}]."
         f" Confirmation on seed {result.confirm_seed}: **{pct(conf.rate())}%**"
-        f" [{pct(conf.rows[-1].low)}, {pct(conf.rows[-1].high)}] (Wilson 95%); quote and compare"
+        f" [{pct(conf.pooled.low)}, {pct(conf.pooled.high)}] (Wilson 95%); quote and compare"
         f" the confirmation run `{conf.run_file.name}`.",
         "",
     ]
@@ -74,8 +79,9 @@ def sweep_text(result: SweepResult) -> str:
         [
             render(headers, body),
             "",
-            f"best: epoch {result.best_epoch} (sweep estimate {pct(best.rate())}%, selected from"
-            f" {len(result.points)}); confirmation on seed {result.confirm_seed}:"
+            f"best: epoch {result.best_epoch} (pooled success over all trials"
+            f" {pct(best.rate())}%, selected from {len(result.points)});"
+            f" confirmation on seed {result.confirm_seed}:"
             f" {pct(result.confirmation.rate())}% -> {result.confirmation.run_file}",
         ]
     )
@@ -85,14 +91,14 @@ def sweep_plot(result: SweepResult, path: Path) -> None:
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(7, 4))
     epochs = [p.epoch for p in result.points]
-    for task in [r.task for r in result.points[0].rows]:
+    for task in [r.task for r in result.points[0].rows if r.task != TASK_MEAN]:
         rows = [next(r for r in p.rows if r.task == task) for p in result.points]
         line = ax.plot(
             epochs,
             [100 * r.rate for r in rows],
             marker="o",
             label=task,
-            linewidth=2.5 if task == "Average" else 1.2,
+            linewidth=2.5 if task == POOLED else 1.2,
         )
         ax.fill_between(
             epochs,
@@ -163,9 +169,7 @@ def variance_markdown(rows: Sequence[VarianceRow], command: str, fixed_noise: bo
             " binomial std is sqrt(p(1-p)/N) at the mean rate, the spread expected for"
             " independent trials.",
             "",
-            "| " + " | ".join(headers) + " |",
-            "|" + "---|" * len(headers),
-            *("| " + " | ".join(row) + " |" for row in body),
+            md_table(headers, body),
             "",
         ]
     )

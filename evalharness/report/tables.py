@@ -26,3 +26,15 @@ def render(
 
 def pct(value: float, digits: int = 1) -> str:
     return "-" if value != value else f"{100 * value:.{digits}f}"
+
+
+def md_cell(text: str) -> str:
+    """A Markdown table cell: `|` escaped (GFM), line breaks flattened."""
+    return str(text).replace("\\", "\\\\").replace("|", "\\|").replace("\n", " ")
+
+
+def md_table(headers: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
+    """A GitHub-flavoured Markdown table (every cell escaped)."""
+    lines = ["| " + " | ".join(md_cell(h) for h in headers) + " |", "|" + "---|" * len(headers)]
+    lines += ["| " + " | ".join(md_cell(c) for c in r) + " |" for r in rows]
+    return "\n".join(lines)

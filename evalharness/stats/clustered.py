@@ -11,7 +11,10 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import NDArray
 from scipy import stats
+
+Counts = Sequence[int] | NDArray[np.integer]  # per-cluster counts, shape (K,)
 
 
 @dataclass(frozen=True, slots=True)
@@ -27,7 +30,7 @@ class ClusteredResult:
     resamples: int = 0
 
 
-def _arrays(b: Sequence[int], c: Sequence[int]) -> np.ndarray:
+def _arrays(b: Counts, c: Counts) -> np.ndarray:
     bb, cc = np.asarray(b, dtype=float), np.asarray(c, dtype=float)
     if bb.shape != cc.shape or bb.ndim != 1:
         raise ValueError("b and c must be 1-d sequences of the same length")
@@ -36,7 +39,7 @@ def _arrays(b: Sequence[int], c: Sequence[int]) -> np.ndarray:
     return bb - cc
 
 
-def obuchowski(b: Sequence[int], c: Sequence[int]) -> ClusteredResult:
+def obuchowski(b: Counts, c: Counts) -> ClusteredResult:
     """Obuchowski (1998): X2 = ((K - 1) / K) (sum D_k)^2 / sum D_k^2 against chi2(1).
     p = 1 when every D_k is 0."""
     dk = _arrays(b, c)
@@ -48,7 +51,7 @@ def obuchowski(b: Sequence[int], c: Sequence[int]) -> ClusteredResult:
     return ClusteredResult(x2, float(stats.chi2.sf(x2, 1)), "obuchowski", k)
 
 
-def durkalski(b: Sequence[int], c: Sequence[int], n: Sequence[int]) -> ClusteredResult:
+def durkalski(b: Counts, c: Counts, n: Counts) -> ClusteredResult:
     """Durkalski et al. (2003): X2 = (sum D_k / n_k)^2 / sum (D_k / n_k)^2 against chi2(1)."""
     dk = _arrays(b, c)
     nk = np.asarray(n, dtype=float)
@@ -63,8 +66,8 @@ def durkalski(b: Sequence[int], c: Sequence[int], n: Sequence[int]) -> Clustered
 
 
 def sign_flip(
-    b: Sequence[int],
-    c: Sequence[int],
+    b: Counts,
+    c: Counts,
     seed: int = 0,
     resamples: int = 20_000,
     exact_up_to: int = 16,

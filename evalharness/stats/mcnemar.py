@@ -76,3 +76,22 @@ def mcnemar(
         return McNemarResult(b, c, float(min(b, c)), min(1.0, p), used, method)
     x2 = max(abs(b - c) - 1, 0) ** 2 / n if used == "yates" else (b - c) ** 2 / n
     return McNemarResult(b, c, float(x2), float(stats.chi2.sf(x2, 1)), used, method)
+
+
+def smallest_p(
+    n_discordant: int, method: str = "auto", threshold: int = DEFAULT_THRESHOLD
+) -> float:
+    """The smallest p value the test can give with `n_discordant` = b + c pairs (at the most
+    extreme split b = n, c = 0). When it is >= alpha no outcome can be significant: a test that
+    could never reject says nothing about a regression."""
+    return mcnemar(n_discordant, 0, method, threshold).p_value
+
+
+def min_discordant(
+    alpha: float, method: str = "auto", threshold: int = DEFAULT_THRESHOLD, limit: int = 10_000
+) -> int:
+    """The fewest discordant pairs with which the test can reach p < alpha."""
+    for n in range(1, limit + 1):
+        if smallest_p(n, method, threshold) < alpha:
+            return n
+    raise ValueError(f"no number of discordant pairs up to {limit} reaches p < {alpha}")

@@ -12,14 +12,14 @@ simulator.
 from __future__ import annotations
 
 import importlib
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from typing import Any, NamedTuple, Protocol
 
 import numpy as np
 
 from evalharness.errors import EvalHarnessError, did_you_mean
-from evalharness.scenarios import Trial
+from evalharness.scenarios import Scenario, Trial
 
 
 class StepResult(NamedTuple):
@@ -98,7 +98,8 @@ ADAPTERS: dict[str, AdapterInfo] = {
         "evalharness.suites.robocasa:RoboCasaSuite",
         "robocasa is not on PyPI: git clone https://github.com/robocasa/robocasa && "
         "pip install -e robocasa && "
-        "python robocasa/robocasa/scripts/download_kitchen_assets.py",
+        "python robocasa/robocasa/scripts/download_kitchen_assets.py"
+        " (RoboCasa 1.x also needs robosuite from its master branch)",
         "RoboCasa kitchens on robosuite (needs ~10 GB of assets)",
         "robocasa",
     ),
@@ -128,6 +129,35 @@ def adapter_modules(name: str) -> list[str]:
     """Modules worth importing once before workers fork (the adapter and its simulator)."""
     info = ADAPTERS.get(name)
     return [] if info is None else [info.target.partition(":")[0], info.requires_module]
+
+
+def adapter_options(name: str) -> frozenset[str] | None:
+    """The option names an adapter accepts (its module's ``OPTIONS``), read without importing
+    the simulator; None for an unknown adapter."""
+    info = ADAPTERS.get(name)
+    if info is None:
+        return None
+    module = importlib.import_module(info.target.partition(":")[0])
+    names: Iterable[str] = module.OPTIONS
+    return frozenset(names)
+
+
+def check_options(scenario: Scenario) -> None:
+    """Refuse option names the scenario's adapter does not know, before any trial runs, with a
+    did-you-mean hint (the `[options]` table and every task's `options`)."""
+    allowed = adapter_options(scenario.adapter)
+    if allowed is None:
+        return  # load_adapter reports the unknown adapter
+    tables = [("[options]", scenario.options)]
+    tables += [(f"tasks[{t.index}] ({t.name}).options", t.options) for t in scenario.tasks]
+    for where, table in tables:
+        for key in table:
+            if key not in allowed:
+                raise EvalHarnessError(
+                    f"{scenario.source_name}: {where}: unknown {scenario.adapter} option"
+                    f" {key!r}{did_you_mean(key, allowed)}; options are:"
+                    f" {', '.join(sorted(allowed))}"
+                )
 
 
 def check_tasks(suite: Suite, tasks: list[str], suite_name: str) -> None:

@@ -39,7 +39,7 @@ _NO_GRASP = {
     "window-close-v3",
     "window-open-v3",
 }
-_OPTIONS = {"goal_observable"}
+OPTIONS = {"goal_observable"}
 
 
 def _default_instruction(task: str) -> str:
@@ -50,10 +50,10 @@ class MetaWorldTaskEnv:
     def __init__(self, task: str, options: Mapping[str, Any]) -> None:
         from metaworld.env_dict import ALL_V3_ENVIRONMENTS
 
-        unknown = set(options) - _OPTIONS
+        unknown = set(options) - OPTIONS
         if unknown:
             raise EvalHarnessError(
-                f"metaworld: unknown option(s) {sorted(unknown)}; options are {sorted(_OPTIONS)}"
+                f"metaworld: unknown option(s) {sorted(unknown)}; options are {sorted(OPTIONS)}"
             )
         self.task = task
         self._env = ALL_V3_ENVIRONMENTS[task]()

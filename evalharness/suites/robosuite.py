@@ -20,6 +20,7 @@ Stage flags: ``approach`` (end effector within 5 cm of ``grasp_pos``),
 
 from __future__ import annotations
 
+import logging
 import os
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
@@ -32,7 +33,29 @@ from evalharness.scenarios import Trial
 from evalharness.suites import StepResult, package_version
 
 CONSTRUCTION_SEED = 0
-_OPTIONS = {"robot", "controller", "camera_obs", "cameras", "camera_size", "control_freq"}
+
+# What robosuite 1.5 logs when it is imported, in every process that imports it: advice about
+# its private macro file and optional extras (robosuite_models, mink) that no suite here uses.
+_IMPORT_NOISE = ("private macro file", "setup_macros.py", "robosuite_models", "mink-based")
+
+
+def _drop_import_noise(record: logging.LogRecord) -> bool:
+    return not any(text in record.getMessage() for text in _IMPORT_NOISE)
+
+
+def quiet_robosuite_logs() -> None:
+    """Drop robosuite's import-time advice (5 lines per process) and keep its real warnings.
+    A filter on its logger, installed before robosuite is first imported: robosuite resets the
+    logger's level and adds its handler at import, but leaves filters alone."""
+    logger = logging.getLogger("robosuite_logs")
+    if _drop_import_noise not in logger.filters:
+        logger.addFilter(_drop_import_noise)
+
+
+# Installed when this adapter module is imported: the worker forkserver imports it just before
+# robosuite itself (see suites.adapter_modules), so no worker prints the advice either.
+quiet_robosuite_logs()
+OPTIONS = {"robot", "controller", "camera_obs", "cameras", "camera_size", "control_freq"}
 
 
 @dataclass(frozen=True)
@@ -99,24 +122,23 @@ TASKS: dict[str, RobosuiteTask] = {
 
 
 def _import_robosuite() -> Any:
+    quiet_robosuite_logs()
     try:
         import robosuite
     except ModuleNotFoundError as exc:
         raise EvalHarnessError(
             f"the robosuite suite needs {exc.name!r}: pip install 'evalharness[robosuite]'"
         ) from None
-    import logging
-
     logging.getLogger("robosuite_logs").setLevel(logging.WARNING)
     return robosuite
 
 
 def make_kwargs(task: str, options: Mapping[str, Any], horizon: int) -> dict[str, Any]:
     """The keyword arguments for ``robosuite.make`` (also used by the RoboCasa adapter)."""
-    unknown = set(options) - _OPTIONS
+    unknown = set(options) - OPTIONS
     if unknown:
         raise EvalHarnessError(
-            f"robosuite: unknown option(s) {sorted(unknown)}; options are {sorted(_OPTIONS)}"
+            f"robosuite: unknown option(s) {sorted(unknown)}; options are {sorted(OPTIONS)}"
         )
     camera_obs = bool(options.get("camera_obs", False))
     cameras = list(options.get("cameras", ["agentview"]))

@@ -76,15 +76,23 @@ class LearnedPolicy:
     def unavailable_reason(cls) -> str | None:
         return torch_missing()
 
+    def validate(self, adapter: str, tasks: tuple[str, ...]) -> None:
+        """Refuse, before any trial, a suite this checkpoint cannot act in."""
+        if adapter != "metaworld":
+            raise EvalHarnessError(
+                f"plugin {self.variant!r} reads Meta-World observations; suite adapter"
+                f" {adapter!r} is not supported (a RoboCasa-capable policy registers its own"
+                " plugin)"
+            )
+        unknown = [t for t in tasks if t not in self.cfg.tasks]
+        if unknown:
+            raise EvalHarnessError(
+                f"plugin {self.variant!r}: the checkpoint was trained on"
+                f" {', '.join(self.cfg.tasks)}, not {', '.join(unknown)} (use --tasks)"
+            )
+
     def reset(self, ctx: TrialContext) -> None:
-        if ctx.adapter != "metaworld":
-            raise EvalHarnessError(
-                f"the reference policies read Meta-World observations; got adapter {ctx.adapter!r}"
-            )
-        if ctx.task not in self.cfg.tasks:
-            raise EvalHarnessError(
-                f"checkpoint was trained on {list(self.cfg.tasks)}, not {ctx.task!r}"
-            )
+        self.validate(ctx.adapter, (ctx.task,))
         self._ctx = ctx
         self._task = self.cfg.tasks.index(ctx.task)
         self._sq_err = []

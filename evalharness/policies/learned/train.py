@@ -38,11 +38,43 @@ class TrainConfig:
     batch_size: int = 256
     lr: float = 1e-3
     model: dict[str, Any] = field(default_factory=dict)  # ModelConfig overrides
+    force: bool = False  # replace the checkpoints of an earlier training in out_dir/variant
 
 
 def checkpoint_path(out_dir: str | Path, variant: str, epoch: int) -> Path:
     """The documented layout: <out_dir>/<variant>/epoch_<N>.pt"""
     return Path(out_dir) / variant / f"epoch_{epoch}.pt"
+
+
+def check_tasks(tasks: Sequence[str]) -> None:
+    """Refuse tasks Meta-World does not have, with a did-you-mean hint."""
+    from evalharness.errors import did_you_mean
+
+    try:
+        from metaworld.env_dict import ALL_V3_ENVIRONMENTS
+    except ModuleNotFoundError:
+        raise EvalHarnessError(
+            "training needs Meta-World: pip install 'evalharness[metaworld]'"
+        ) from None
+    for task in tasks:
+        if task not in ALL_V3_ENVIRONMENTS:
+            raise EvalHarnessError(
+                f"unknown Meta-World task {task!r}{did_you_mean(task, ALL_V3_ENVIRONMENTS)}"
+            )
+
+
+def claim_output(out_dir: str | Path, variant: str, force: bool) -> None:
+    """Refuse to train into a directory that holds an earlier training (its epochs would mix
+    with the new ones), unless `force`: then the earlier checkpoints are removed first."""
+    directory = Path(out_dir) / variant
+    earlier = sorted(directory.glob("epoch_*.pt")) + sorted(directory.glob("training.json"))
+    if earlier and not force:
+        raise EvalHarnessError(
+            f"{directory} already holds a training ({len(earlier)} files); pass --force to"
+            " replace it, or choose another --out-dir"
+        )
+    for path in earlier:
+        path.unlink()
 
 
 def collect_demos(
@@ -105,6 +137,8 @@ def train(cfg: TrainConfig, log: Callable[[str], None] = print) -> list[Path]:
     epochs = sorted(set(cfg.epochs))
     if not epochs or epochs[0] < 1:
         raise EvalHarnessError(f"epochs must be positive integers, got {cfg.epochs}")
+    check_tasks(cfg.tasks)
+    claim_output(cfg.out_dir, cfg.variant, cfg.force)
     model_cfg = ModelConfig(variant=cfg.variant, tasks=tuple(cfg.tasks), **cfg.model)
     start = time.perf_counter()
     data = collect_demos(
