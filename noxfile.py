@@ -18,8 +18,8 @@ def tests(session: nox.Session) -> None:
 @nox.session
 def lint(session: nox.Session) -> None:
     session.install("ruff")
-    session.run("ruff", "check", "evalharness", "tests", "noxfile.py")
-    session.run("ruff", "format", "--check", "evalharness", "tests", "noxfile.py")
+    session.run("ruff", "check", "evalharness", "tests", "examples", "noxfile.py")
+    session.run("ruff", "format", "--check", "evalharness", "tests", "examples", "noxfile.py")
 
 
 @nox.session
@@ -31,5 +31,6 @@ def typecheck(session: nox.Session) -> None:
 @nox.session
 def bench(session: nox.Session) -> None:
     """Throughput ratios measured side by side (not timed unit tests)."""
-    session.install("-e", ".[metaworld]")
+    session.install("torch==2.13.0", "-e", ".[metaworld,learned]")
     session.run("python", "tests/benchmarks/bench_throughput.py", *session.posargs)
+    session.run("python", "tests/benchmarks/bench_service.py")

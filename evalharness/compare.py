@@ -136,7 +136,7 @@ def pair_runs(base: Run, other: Run, allow_partial: bool = False, errors: str = 
             raise EvalHarnessError(
                 f"cannot compare {label} with --errors exclude: every one of the {excluded}"
                 " paired trials has an error or timeout on at least one side (use --errors fail,"
-                " or fix the errors and rerun with --resume --retry-errors)"
+                " or fix the errors and rerun the runs with --retry-errors)"
             )
     for side in ("base", "other"):
         merged[f"success_{side}"] = merged[f"success_{side}"].astype(bool) & merged[f"ok_{side}"]
@@ -235,6 +235,7 @@ class StageRow:
     stages: tuple[tuple[str, float], ...]
     overall: float
     success: float = float("nan")
+    tasks: tuple[str, ...] = ()  # the tasks whose trials are in n
 
 
 @dataclass(frozen=True)
@@ -344,7 +345,8 @@ def stage_rows(
         reached = now
     overall = float(reached.sum() / len(sub))  # = the product of the chain
     success = float(sub[success_col].to_numpy(bool).mean())
-    return StageRow(label, len(sub), tuple(rates), overall, success)
+    tasks = tuple(dict.fromkeys(sub["task"])) if "task" in sub.columns else ()
+    return StageRow(label, len(sub), tuple(rates), overall, success, tasks)
 
 
 @dataclass(frozen=True)

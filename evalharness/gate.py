@@ -5,7 +5,13 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from evalharness.compare import Comparison, TableResult
-from evalharness.stats.mcnemar import min_discordant, smallest_p
+from evalharness.stats.mcnemar import DEFAULT_THRESHOLD, mcnemar, min_discordant, smallest_p
+
+
+def smallest_method(n: int, method: str, threshold: int) -> str:
+    """The McNemar variant `method` resolves to with n discordant pairs ('exact', 'yates'...)."""
+    return mcnemar(n, 0, method, threshold).method
+
 
 REQUIREMENTS = ("no-regression", "improvement")
 
@@ -37,18 +43,34 @@ class GateDecision:
         return f"{verdict}: " + (failed[0].reason if failed else self.checks[0].reason)
 
 
-def underpowered(t: TableResult, alpha: float) -> str | None:
-    """Why the table's test could not reject at `alpha` whatever the outcome, or None."""
+def underpowered(
+    t: TableResult,
+    alpha: float,
+    require: str = "no-regression",
+    threshold: int = DEFAULT_THRESHOLD,
+) -> str | None:
+    """Why the table's test could not reject at `alpha` whatever the outcome (even its most
+    extreme split b = n, c = 0 under the same method and threshold), or None."""
     n = t.b + t.c
-    low = smallest_p(n, t.mcnemar.requested)
+    low = smallest_p(n, t.mcnemar.requested, threshold)
     if low < alpha:
         return None
-    need = min_discordant(alpha, t.mcnemar.requested)
+    need = min_discordant(alpha, t.mcnemar.requested, threshold)
+    used = smallest_method(n, t.mcnemar.requested, threshold)
+    what = (
+        "regression could have been detected"
+        if require == "no-regression"
+        else ("improvement could have been shown")
+    )
+    why = (
+        "no discordant pairs (p = 1 by definition)"
+        if n == 0
+        else f"{n} discordant pairs; with {n} the smallest p value the {used} McNemar test can"
+        f" give is {low:.4g} >= alpha={alpha}"
+    )
     return (
-        f"UNDERPOWERED: {t.task} has {n} discordant pairs; the smallest p value"
-        f" {t.mcnemar.requested} McNemar can give with {n} is {low:.4g} >= alpha={alpha}, so no"
-        f" regression could have been detected (at least {need} discordant pairs are needed;"
-        " run more trials, see `evalharness plan`)"
+        f"UNDERPOWERED: {t.task} has {why}, so no {what} (at least {need} discordant pairs are"
+        " needed; run more trials, see `evalharness plan`)"
     )
 
 
@@ -83,6 +105,7 @@ def decide(
     min_discordant_pairs: int = 0,
     fail_underpowered: bool = False,
     notes: tuple[str, ...] = (),
+    threshold: int = DEFAULT_THRESHOLD,
 ) -> GateDecision:
     """Decide on the pooled table (two-sided McNemar; the direction is the sign of c - b).
 
@@ -102,7 +125,7 @@ def decide(
     pooled = comparison.pooled
     checks = [_check(pooled, require, alpha, use_holm=False)]
     warnings = list(notes)
-    weak = underpowered(pooled, alpha)
+    weak = underpowered(pooled, alpha, require, threshold)
     if weak is not None:
         warnings.append(weak)
         if fail_underpowered:
@@ -128,7 +151,7 @@ def decide(
         checks += [_check(t, require, alpha, use_holm=True) for t in comparison.tasks]
         warnings += [
             f"per task: {w}"
-            for w in (underpowered(t, alpha) for t in comparison.tasks)
+            for w in (underpowered(t, alpha, require, threshold) for t in comparison.tasks)
             if w is not None
         ]
     passed = all(c.passed for c in checks)

@@ -141,6 +141,12 @@ def run_trial(trial: Trial, env: TaskEnv, policy: Any, adapter: str) -> TrialRec
         tb = traceback.extract_tb(exc.__traceback__)
         if tb:
             text += f" (at {tb[-1].filename}:{tb[-1].lineno})"
+        abort = getattr(policy, "abort", None)  # optional: release the failed trial
+        if callable(abort):
+            try:
+                abort()
+            except Exception:
+                pass
         return TrialRecord.failed(trial, ERROR, text, time.perf_counter() - start)
     return TrialRecord.of(
         trial,

@@ -19,12 +19,13 @@ from evalharness import SCHEMA_VERSION, __version__
 from evalharness.errors import EvalHarnessError, RunFailed, RunInterrupted
 from evalharness.executors.local import LocalExecutor, WorkerSpec
 from evalharness.outputs import ensure_dir
-from evalharness.policies.loader import code_identity, policy_modules
+from evalharness.policies.loader import policy_identity, policy_modules
 from evalharness.record.reader import Run, read_run
 from evalharness.record.reader import trial_key_string as key_string_of
 from evalharness.record.writer import RunWriter, copy_run
 from evalharness.rollout import OK, TrialRecord
 from evalharness.scenarios import Scenario, Trial, key_string
+from evalharness.service.local import TOKEN_ENV, LocalService, ServiceError, start_local_service
 from evalharness.suites import (
     Suite,
     adapter_modules,
@@ -52,6 +53,9 @@ class RunConfig:
     retry_errors: bool = False
     max_errors: int | None = None
     command: str = ""
+    policy_service: bool = False  # build the policy once, in a policy process (see service/)
+    max_batch: int = 16
+    max_wait_ms: float = 2.0
 
 
 __all__ = ["RunFailed", "RunInterrupted"]  # raised by execute(); defined in errors.py
@@ -69,33 +73,17 @@ def default_out(
 ) -> Path:
     """`runs/<suite>-<policy>[-<checkpoint>][-args<digest>]-seed<seed>.mcap`: two checkpoints
     or two argument sets of one policy never share a default file. The checkpoint part is its
-    file stem (with the parent directory's name, `early_fusion-epoch_80`); the arguments part is
-    the first 8 hex digits of SHA-256 of their canonical JSON."""
+    file stem and 8 hex digits of SHA-256 of its absolute path (`epoch_80-1a2b3c4d`); the
+    arguments part the first 8 hex digits of SHA-256 of their canonical JSON."""
     parts = [scenario.name, _slug(policy.removeprefix("plugin:"))]
     if checkpoint:
         ck = Path(checkpoint)
-        parts.append(_slug(f"{ck.parent.name}-{ck.stem}" if ck.parent.name else ck.stem))
+        where = hashlib.sha256(str(ck.resolve()).encode()).hexdigest()[:8]
+        parts.append(_slug(f"{ck.stem}-{where}"))
     if policy_args:
         blob = json.dumps(dict(policy_args), sort_keys=True, default=str)
         parts.append("args" + hashlib.sha256(blob.encode()).hexdigest()[:8])
     return Path("runs") / ("-".join(parts) + f"-seed{scenario.seed}.mcap")
-
-
-def checkpoint_digest(path: str | None) -> str | None:
-    """SHA-256 of a checkpoint file (or of every file under a checkpoint directory)."""
-    if path is None:
-        return None
-    p = Path(path)
-    if not p.exists():
-        raise EvalHarnessError(f"checkpoint not found: {path}")
-    digest = hashlib.sha256()
-    files = [p] if p.is_file() else sorted(f for f in p.rglob("*") if f.is_file())
-    for f in files:
-        digest.update(str(f.relative_to(p) if p.is_dir() else f.name).encode())
-        with open(f, "rb") as fh:
-            for block in iter(lambda: fh.read(1 << 20), b""):
-                digest.update(block)
-    return "sha256:" + digest.hexdigest()
 
 
 def check_output(out: Path, force: bool, resume: bool = False) -> None:
@@ -117,18 +105,29 @@ def check_output(out: Path, force: bool, resume: bool = False) -> None:
         ) from None
 
 
-def run_info(cfg: RunConfig, suite: Suite) -> dict[str, Any]:
+def run_info(
+    cfg: RunConfig, suite: Suite, served: Mapping[str, Any] | None = None
+) -> dict[str, Any]:
+    """The run metadata. `policy` is the identity of the policy that acts (for a remote policy,
+    the one the server reports); `service` says how it was reached."""
     sc = cfg.scenario
+    if served is None:
+        policy = policy_identity(cfg.policy, cfg.checkpoint, cfg.policy_args)
+        service: dict[str, Any] = {"mode": "in-process"}
+    else:
+        policy = dict(served["served"])
+        service = {
+            "mode": "policy-service" if cfg.policy_service else "remote",
+            "protocol": served["protocol"],
+            "batching": served["batching"],
+        }
+        if not cfg.policy_service:
+            service["address"] = cfg.policy.removeprefix("remote:")
     return {
         "schema_version": SCHEMA_VERSION,
         "harness_version": __version__,
-        "policy": {
-            "spec": cfg.policy,
-            "args": dict(cfg.policy_args),
-            "checkpoint": cfg.checkpoint,
-            "checkpoint_digest": checkpoint_digest(cfg.checkpoint),
-            "code": code_identity(cfg.policy),
-        },
+        "policy": policy,
+        "service": service,
         "suite": {
             "name": sc.name,
             "adapter": sc.adapter,
@@ -167,6 +166,13 @@ class PreparedRun:
     executor: LocalExecutor
     planned: int
     previous: Run | None = None
+    service: LocalService | None = None
+
+    def release(self) -> None:
+        """Stop the workers and the policy process (when the run will not execute)."""
+        self.executor.shutdown()
+        if self.service is not None:
+            self.service.stop()
 
 
 _RESUME_FIELDS = (
@@ -255,36 +261,62 @@ def prepare(cfg: RunConfig) -> PreparedRun:
     """Validate everything a run needs before any trial starts; raise EvalHarnessError."""
     from evalharness.policies.loader import build_policy
 
+    if cfg.retry_errors:
+        cfg = replace(cfg, resume=True)  # retrying the failed trials continues the file
     if cfg.force and cfg.resume:
-        raise EvalHarnessError("--force and --resume exclude each other")
-    if cfg.retry_errors and not cfg.resume:
-        raise EvalHarnessError("--retry-errors only applies with --resume")
+        raise EvalHarnessError("--force and --resume/--retry-errors exclude each other")
     check_output(cfg.out, cfg.force, cfg.resume)
     if cfg.max_errors is not None and cfg.max_errors < 0:
         raise EvalHarnessError(f"--max-errors must be >= 0, got {cfg.max_errors}")
     check_options(cfg.scenario)
+    remote = cfg.policy.startswith("remote:")
+    if cfg.policy_service and remote:
+        raise EvalHarnessError("--policy-service serves a local policy; remote: is served already")
+    if remote and (cfg.checkpoint is not None or cfg.policy_args):
+        raise EvalHarnessError(
+            "a remote policy's checkpoint and arguments are the server's: pass them to"
+            " `evalharness serve`, not to the client"
+        )
     trials = cfg.scenario.trials(cfg.repeat)
-    spec = WorkerSpec(cfg.scenario.adapter, cfg.policy, cfg.checkpoint, dict(cfg.policy_args))
-    executor = LocalExecutor(
-        spec,
-        cfg.workers,
-        cfg.trial_timeout,
-        preload=[*adapter_modules(cfg.scenario.adapter), *policy_modules(cfg.policy)],
-    )
-    executor.start(len(trials))  # workers start up while the inputs are validated here
+    service = None
+    executor = None
     try:
+        if cfg.policy_service:  # the policy is built once, in its own process
+            service = start_local_service(
+                cfg.policy, cfg.checkpoint, cfg.policy_args, cfg.max_batch, cfg.max_wait_ms
+            )
+        if service is not None or remote:
+            target = service.spec if service is not None else cfg.policy
+            token = service.token if service is not None else os.environ.get(TOKEN_ENV)
+            spec = WorkerSpec(cfg.scenario.adapter, target, None, {}, token)
+            preload = adapter_modules(cfg.scenario.adapter)
+        else:
+            spec = WorkerSpec(
+                cfg.scenario.adapter, cfg.policy, cfg.checkpoint, dict(cfg.policy_args)
+            )
+            preload = [*adapter_modules(cfg.scenario.adapter), *policy_modules(cfg.policy)]
+        executor = LocalExecutor(spec, cfg.workers, cfg.trial_timeout, preload=preload)
+        executor.start(len(trials))  # workers start up while the inputs are validated here
         suite = load_adapter(cfg.scenario.adapter)
         check_tasks(suite, cfg.scenario.task_names, cfg.scenario.name)
-        policy = build_policy(cfg.policy, cfg.checkpoint, cfg.policy_args)  # fail fast
+        # fail fast: in-process, a copy of the policy is built here; a served policy is asked
+        try:
+            policy = build_policy(spec.policy, spec.checkpoint, spec.policy_args, spec.token)
+        except ServiceError as exc:
+            raise EvalHarnessError(str(exc)) from None
         try:
             _check_policy(policy, cfg)
+            served = policy.identity if service is not None or remote else None
         finally:
             policy.close()
-        info = run_info(cfg, suite)
+        info = run_info(cfg, suite, served)
         info["command"] = cfg.command or " ".join(sys.argv)
         previous = _previous(cfg, info)
     except BaseException:
-        executor.shutdown()
+        if executor is not None:
+            executor.shutdown()
+        if service is not None:
+            service.stop()
         raise
     todo = trials
     if previous is not None:
@@ -306,9 +338,10 @@ def prepare(cfg: RunConfig) -> PreparedRun:
             },
         ]
         info = {**previous.info, "resumes": resumes}
+    prepared = PreparedRun(cfg, todo, info, executor, len(trials), previous, service)
     if not todo:
-        executor.shutdown()
-    return PreparedRun(cfg, todo, info, executor, len(trials), previous)
+        prepared.release()
+    return prepared
 
 
 def _open_writer(prepared: PreparedRun) -> RunWriter:
@@ -350,7 +383,7 @@ def execute(
                     f"stopped after {errors} failed trials (error/timeout) in this session"
                     f" (--max-errors {cfg.max_errors}); {writer.count} trials are recorded in"
                     f" {cfg.out}; most frequent cause: {groups[0].message}; fix the cause, then"
-                    " rerun with --resume --retry-errors",
+                    " rerun with --retry-errors",
                     format_error_groups(groups),
                 )
 
@@ -359,6 +392,9 @@ def execute(
                 prepared.executor.run(trials, record)
         except KeyboardInterrupt:
             raise RunInterrupted(cfg.out, writer.count, prepared.planned) from None
+        finally:
+            if prepared.service is not None:
+                prepared.service.stop()
     return records
 
 
@@ -408,6 +444,6 @@ def check_usable(records: Sequence[Mapping[str, Any]], out: Path, details: bool 
     if records and all(r["status"] != OK for r in records):
         raise RunFailed(
             f"every one of the {len(records)} trials in {out} ended in error or timeout: there"
-            " is no result; fix the cause, then rerun with --resume --retry-errors",
+            " is no result; fix the cause, then rerun with --retry-errors",
             format_error_groups(error_groups(records)) if details else (),
         )

@@ -71,3 +71,13 @@ class Flaky(_Faulty):
         if self.hit and flag and os.path.exists(flag):
             raise RuntimeError("flaky infrastructure failed on purpose")
         return super().act(obs)
+
+
+class Counting(OraclePolicy):
+    """The oracle, appending a line to the file named by $EVALHARNESS_TEST_COUNT each time it
+    is constructed (in whichever process builds it)."""
+
+    def __init__(self, checkpoint=None, noise_std=0.5):
+        super().__init__(checkpoint, noise_std=noise_std)
+        with open(os.environ["EVALHARNESS_TEST_COUNT"], "a") as fh:
+            fh.write(f"{os.getpid()}\n")

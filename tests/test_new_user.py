@@ -168,13 +168,14 @@ def _bad_invocations(tmp_path):
             [*run, "--episodes", "0"],
             [*run, "--workers", "0"],
             [*run, "--trial-timeout", "-1"],
+            [*run, "--trial-timeout", "nan"],
             [*run, "--max-errors", "-1"],
             [*run, "--seed", "-5"],
             [*run, "--trials", "x"],
             [*run, "-o", unwritable],
             [*run, "-o", str(tmp_path)],
-            [*run, "--retry-errors"],
             [*run, "--resume", "--force"],
+            [*run, "--retry-errors", "--force"],
             [*run, "--policy-arg", "=3"],
             [*run, "--checkpoint", str(tmp_path / "none.pt")],
             ["run", "--policy", "plugin:nope", "--suite", "smoke"],
@@ -222,6 +223,9 @@ def _bad_invocations(tmp_path):
             ["plan", "--p10", "0.6", "--p01", "0.6"],
             ["plan", "--p10", "0.2", "--p01", "0.2"],
             ["plan", "--p10", "x", "--p01", "0.2"],
+            ["plan", "--p10", "nan", "--p01", "0.4"],
+            ["plan", "--p10", "0.1", "--p01", "0.4", "--power", "nan"],
+            ["plan", "--p10", "0.1", "--p01", "0.4", "--alpha", "inf"],
         ],
         "sweep": [
             ["sweep", "--policy", "plugin:oracle", "--suite", "smoke", "--checkpoints", "x.pt"],
@@ -304,6 +308,14 @@ def _bad_invocations(tmp_path):
         ],
         "suites": [["suites", "--tasks", "nope"], ["suites", "--bogus"]],
         "policies": [["policies", "extra"]],
+        "serve": [
+            ["serve", "--policy", "plugin:oracle", "--port", "0", "--host", "0.0.0.0"],
+            ["serve", "--policy", "plugin:nope", "--port", "0"],
+            ["serve", "--policy", "plugin:oracle", "--port", "70000"],
+            ["serve", "--policy", "remote:127.0.0.1:1", "--port", "0"],
+            ["serve", "--policy", "plugin:oracle", "--port", "0", "--max-batch", "0"],
+            ["serve", "--policy", "plugin:oracle", "--port", "0", "--max-wait-ms", "nan"],
+        ],
     }
     return rows
 
@@ -313,14 +325,28 @@ def test_no_subcommand_crashes_on_bad_input(tmp_path, cli):
     from evalharness.cli import _COMMANDS
 
     assert set(rows) == set(_COMMANDS)  # every subcommand is in the sweep
-    for command, invocations in rows.items():
-        allowed = {0, 1, 2} if command == "gate" else {0, 2}
+    for invocations in rows.values():
         for args in invocations:
             proc = cli(*args, cwd=tmp_path)
-            assert proc.returncode in allowed, (args, proc.returncode, proc.stderr)
+            # every row is bad input: refused with exit 2 and one line, never run or crashed
+            assert proc.returncode == 2, (args, proc.returncode, proc.stdout, proc.stderr)
             assert "Traceback" not in proc.stderr, (args, proc.stderr)
-            if proc.returncode == 2:
-                assert proc.stderr.strip().splitlines()[-1].startswith("error: "), args
+            assert proc.stderr.strip().splitlines()[-1].startswith("error: "), args
+
+
+def test_a_closed_pipe_is_not_read_as_gate_failed(tmp_path):
+    a = synthetic(tmp_path / "a.mcap")
+    for args in (["gate", str(a), str(a)], ["suites"], ["compare", str(a), str(a)]):
+        proc = subprocess.run([sys.executable, "-m", "evalharness", *args], capture_output=True)
+        assert proc.returncode == 0
+        reader, writer = os.pipe()
+        os.close(reader)  # nobody reads: the first write meets a closed pipe
+        closed = subprocess.run(
+            [sys.executable, "-m", "evalharness", *args], stdout=writer, stderr=subprocess.PIPE
+        )
+        os.close(writer)
+        assert closed.returncode not in (0, 1), (args, closed.returncode)  # SIGPIPE, not "failed"
+        assert b"Traceback" not in closed.stderr
 
 
 # 5. Errors are visible: a summary of the distinct messages; all-error runs exit 3.
@@ -423,6 +449,26 @@ def test_retry_errors_completes_a_run_once_the_cause_is_gone(tmp_path, cli):
     assert final.trials[cols].equals(read_run(reference).trials[cols])
 
 
+def test_studies_retry_their_error_trials(tmp_path, cli):
+    flag = tmp_path / "fault-on"
+    flag.write_text("1")
+    env = {"EVALHARNESS_TOKEN": "unused", "EVALHARNESS_TEST_FAULT": str(flag)}
+    (tmp_path / "ck_1.txt").write_text("x")
+    args = [
+        "sweep", "--policy", f"{FAULTS}:Flaky", *SMOKE, "--workers", "1",
+        "--checkpoints", str(tmp_path / "ck_{epoch}.txt"), "--epochs", "1",
+        "--out-dir", str(tmp_path / "sweep"),
+    ]  # fmt: skip
+    first = cli(*args, env=env)
+    assert first.returncode == 0, first.stderr
+    assert "epoch_1.mcap: failed trials: 1" in first.stdout
+    flag.unlink()
+    again = cli(*args, "--retry-errors", env=env)
+    assert again.returncode == 0, again.stderr
+    assert "failed trials" not in again.stdout
+    assert (read_run(tmp_path / "sweep" / "epoch_1.mcap").trials["status"] == "ok").all()
+
+
 # 10. --resume refuses a changed policy file; the run info records the code identity.
 def test_resume_refuses_changed_policy_code(tmp_path, cli):
     plugin = tmp_path / "mine.py"
@@ -493,6 +539,21 @@ def test_markdown_tables_render_as_tables(tmp_path, cli):
 
 
 # 12. The pooled row says what it is; the task mean shows beside it when they differ.
+UNEQUAL = """
+name = "unequal"
+adapter = "metaworld"
+seed = 3
+episodes = 1
+trials = 2
+horizon = 10
+[[tasks]]
+name = "reach-v3"
+episodes = 8
+[[tasks]]
+name = "door-open-v3"
+"""
+
+
 def test_pooled_row_and_task_mean_are_labelled(tmp_path, cli):
     rows = summarize([("reach", "ok", True)] * 8 + [("door", "ok", False)] * 2, ["reach", "door"])
     pooled, mean = rows[-2], rows[-1]
@@ -500,25 +561,15 @@ def test_pooled_row_and_task_mean_are_labelled(tmp_path, cli):
     assert (mean.task, mean.rate) == ("task mean", 0.5)
     equal = summarize([("reach", "ok", True)] * 2 + [("door", "ok", False)] * 2)
     assert [r.task for r in equal][-1] == "pooled"  # equal weights: the two are the same
-    scenario = tmp_path / "unequal.toml"
-    scenario.write_text(
-        'name = "unequal"\nadapter = "metaworld"\nseed = 3\nepisodes = 1\ntrials = 1\nhorizon = 60\n'
-        '[[tasks]]\nname = "reach-v3"\nepisodes = 3\n[[tasks]]\nname = "drawer-close-v3"\n'
+    run = synthetic(
+        tmp_path / "u.mcap", lambda t: (t.key.task == "reach-v3", "ok"), scenario_text=UNEQUAL
     )
-    proc = cli(
-        "run",
-        "--policy",
-        "plugin:random",
-        "--suite",
-        str(scenario),
-        "--quiet",
-        "-o",
-        str(tmp_path / "u.mcap"),
-    )
-    assert proc.returncode in (0, 3), proc.stderr
-    lines = proc.stdout.splitlines()
-    assert any(line.startswith("pooled ") and " 4 " not in line for line in lines)
-    assert any(line.startswith("task mean") and "2 tasks" in line for line in lines)
+    lines = cli("inspect", str(run)).stdout.splitlines()
+    assert next(x for x in lines if x.startswith("pooled")).split()[1:3] == ["16/18", "88.9"]
+    mean_row = next(x for x in lines if x.startswith("task mean")).split()
+    assert mean_row[2:6] == ["2", "tasks", "50.0", "-"]
+    sweep_md = (ROOT / "reports/sweep-early-fusion/sweep.md").read_text()
+    assert "selected by the pooled success rate over all trials" in sweep_md
 
 
 # 13. The stage chain and "overall" agree: overall is the product of the chain.

@@ -50,6 +50,7 @@ _COMMANDS = {
     "plan": ("evalharness.cli.plan:plan", "Pairs needed to detect a difference (power)."),
     "sweep": ("evalharness.cli.studies:sweep", "Scan checkpoints; confirm the best on new seeds."),
     "variance": ("evalharness.cli.studies:variance", "Spread of success over repeated runs."),
+    "serve": ("evalharness.cli.serve:serve", "Serve one policy to simulator workers (network)."),
     "train": ("evalharness.cli.train:train", "Train a reference learned policy (needs torch)."),
     "suites": ("evalharness.cli.listing:suites", "List built-in suites, adapters and tasks."),
     "policies": ("evalharness.cli.listing:policies", "List installed policy plugins."),
@@ -112,7 +113,10 @@ def run_guarded(command: click.Command, argv: Sequence[str], prog_name: str) -> 
         rv = command.main(args=list(argv), prog_name=prog_name, standalone_mode=False)
         return rv if isinstance(rv, int) else 0
     except (KeyboardInterrupt, click.exceptions.Abort):
-        click.echo("interrupted", err=True)
+        hint = ""
+        if [a for a in argv if not a.startswith("-")][:1] in (["run"], ["sweep"], ["variance"]):
+            hint = f"; resume with:\n  {resume_command(argv, prog_name)}"
+        click.echo(f"interrupted{hint}", err=True)
         return 130
     except RunInterrupted as exc:
         click.echo(f"{exc}; resume with:\n  {resume_command(argv, prog_name)}", err=True)
@@ -153,6 +157,9 @@ def run_guarded(command: click.Command, argv: Sequence[str], prog_name: str) -> 
 
 
 def main() -> None:
+    # Output piped into `head` that closes early: die of SIGPIPE quietly (exit 141 in a shell),
+    # as Unix tools do, rather than through click's handler, which exits 1 ("gate failed").
+    signal.signal(signal.SIGPIPE, signal.SIG_DFL)
     sys.exit(run_guarded(cli, sys.argv[1:], "evalharness"))
 
 

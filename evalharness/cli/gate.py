@@ -102,6 +102,7 @@ def gate(
         min_discordant,
         fail_underpowered,
         tuple(report_warnings(report)),
+        threshold,
     )
     verdict = "passed" if decision.passed else "FAILED"
     # Files first: a report that cannot be written is exit 2, never a verdict without it.

@@ -18,7 +18,20 @@ METHODS = ("auto", "exact", "yates", "chi2", "midp")
 
 Decorator = Callable[[Callable[..., Any]], Callable[..., Any]]
 
-PROBABILITY = click.FloatRange(0, 1, min_open=True, max_open=True)
+
+class FiniteFloatRange(click.FloatRange):
+    """click's FloatRange, refusing nan and infinities (they compare false with every bound)."""
+
+    def convert(self, value: Any, param: click.Parameter | None, ctx: click.Context | None) -> Any:
+        import math
+
+        number = super().convert(value, param, ctx)
+        if not math.isfinite(number):
+            self.fail(f"{value!r} is not a finite number.", param, ctx)
+        return number
+
+
+PROBABILITY = FiniteFloatRange(0, 1, min_open=True, max_open=True)
 
 
 def _stack(decorators: list[Decorator]) -> Decorator:
@@ -37,7 +50,8 @@ policy_options = _stack(
             "policy_spec",
             required=True,
             metavar="SPEC",
-            help="plugin:NAME, package.module:attr or path/file.py:attr.",
+            help="plugin:NAME, package.module:attr, path/file.py:attr, or remote:HOST:PORT"
+            " (a policy `evalharness serve` serves; token from $EVALHARNESS_TOKEN).",
         ),
         click.option(
             "--policy-arg",
@@ -80,7 +94,7 @@ execution_options = _stack(
         ),
         click.option(
             "--trial-timeout",
-            type=click.FloatRange(min=0, min_open=True),
+            type=FiniteFloatRange(min=0, min_open=True),
             default=None,
             metavar="SECONDS",
             help="Record a trial that runs longer as 'timeout'.",
@@ -94,6 +108,36 @@ execution_options = _stack(
         ),
         click.option("--quiet", is_flag=True, help="No progress output."),
         click.option("--force", is_flag=True, help="Replace existing run files."),
+        click.option(
+            "--retry-errors",
+            is_flag=True,
+            help="Continue the run file(s) and run again the trials recorded as error/timeout.",
+        ),
+    ]
+)
+
+service_options = _stack(
+    [
+        click.option(
+            "--policy-service",
+            is_flag=True,
+            help="Build the policy once, in one policy process that every worker queries"
+            " (batched); outcomes are the same as in-process.",
+        ),
+        click.option(
+            "--max-batch",
+            type=click.IntRange(min=1),
+            default=16,
+            show_default=True,
+            help="With --policy-service: most requests per act_batch call.",
+        ),
+        click.option(
+            "--max-wait-ms",
+            type=FiniteFloatRange(min=0),
+            default=2.0,
+            show_default=True,
+            help="With --policy-service: how long a batch waits for more requests.",
+        ),
     ]
 )
 
@@ -139,7 +183,7 @@ pairing_options = _stack(
 )
 
 
-def split_tasks(value: str | None) -> list[str] | None:
+def split_tasks(value: str | None, required: bool = False) -> list[str] | None:
     """`--tasks a,b` -> ['a', 'b']; None when not given; an empty list is an error."""
     from evalharness.errors import EvalHarnessError
 
@@ -147,7 +191,8 @@ def split_tasks(value: str | None) -> list[str] | None:
         return None
     tasks = [t.strip() for t in value.split(",") if t.strip()]
     if not tasks:
-        raise EvalHarnessError(f"--tasks names no task: {value!r} (leave it out to run them all)")
+        hint = "" if required else " (leave it out to run them all)"
+        raise EvalHarnessError(f"--tasks names no task: {value!r}{hint}")
     return tasks
 
 

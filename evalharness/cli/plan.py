@@ -5,9 +5,9 @@ from __future__ import annotations
 import click
 
 from evalharness.cli import exit_codes
-from evalharness.cli.options import METHODS, PROBABILITY
+from evalharness.cli.options import METHODS, PROBABILITY, FiniteFloatRange
 
-_RATE = click.FloatRange(0, 1)
+_RATE = FiniteFloatRange(0, 1)
 
 
 @click.command(epilog=exit_codes(0, 2))

@@ -10,7 +10,13 @@ from typing import TYPE_CHECKING, Any
 import click
 
 from evalharness.cli import exit_codes
-from evalharness.cli.options import execution_options, policy_options, split_tasks, suite_options
+from evalharness.cli.options import (
+    execution_options,
+    policy_options,
+    service_options,
+    split_tasks,
+    suite_options,
+)
 
 if TYPE_CHECKING:
     from evalharness.runner import RunConfig
@@ -68,6 +74,7 @@ def make_config(
     "--trials", type=click.IntRange(min=1), default=None, help="Override trials per episode."
 )
 @execution_options
+@service_options
 @click.option(
     "-o",
     "--output",
@@ -84,11 +91,6 @@ def make_config(
     help="Continue an interrupted run file: keep its trials, run only the missing ones. "
     "Refused if the settings or the policy's code differ.",
 )
-@click.option(
-    "--retry-errors",
-    is_flag=True,
-    help="With --resume: also run again the trials recorded as error/timeout.",
-)
 def run(
     policy_spec: str,
     policy_args: tuple[str, ...],
@@ -103,9 +105,12 @@ def run(
     max_errors: int | None,
     quiet: bool,
     force: bool,
+    retry_errors: bool,
+    policy_service: bool,
+    max_batch: int,
+    max_wait_ms: float,
     out: Path | None,
     resume: bool,
-    retry_errors: bool,
 ) -> None:
     """Evaluate a policy on a suite: run every planned trial, record each to an MCAP run file,
     and print per-task success rates with Wilson 95% intervals.
@@ -133,6 +138,9 @@ def run(
         resume=resume,
         retry_errors=retry_errors,
         max_errors=max_errors,
+        policy_service=policy_service,
+        max_batch=max_batch,
+        max_wait_ms=max_wait_ms,
     )
     prepared = prepare(cfg)
     earlier = list(prepared.previous.records if prepared.previous else ())

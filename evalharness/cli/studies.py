@@ -13,6 +13,7 @@ from evalharness.cli import exit_codes
 from evalharness.cli.options import (
     execution_options,
     policy_options,
+    service_options,
     split_ints,
     suite_options,
 )
@@ -52,6 +53,7 @@ def _error_summaries(run_files: Iterable[Path]) -> None:
     "--trials", type=click.IntRange(min=1), default=None, help="Override trials per episode."
 )
 @execution_options
+@service_options
 @_out_dir
 @click.option(
     "--checkpoints",
@@ -80,6 +82,10 @@ def sweep(
     max_errors: int | None,
     quiet: bool,
     force: bool,
+    retry_errors: bool,
+    policy_service: bool,
+    max_batch: int,
+    max_wait_ms: float,
     out_dir: Path | None,
     template: str,
     epochs: str,
@@ -108,7 +114,11 @@ def sweep(
         workers=workers,
         trial_timeout=trial_timeout,
         max_errors=max_errors,
+        policy_service=policy_service,
+        max_batch=max_batch,
+        max_wait_ms=max_wait_ms,
         force=force,
+        retry_errors=retry_errors,
     )
     out = out_dir or Path("reports") / f"sweep-{base.scenario.name}-{policy_spec.split(':')[-1]}"
     ensure_dir(out)
@@ -126,6 +136,7 @@ def sweep(
 @click.option("--checkpoint", default=None, metavar="PATH")
 @suite_options
 @execution_options
+@service_options
 @_out_dir
 @click.option("--trials-per-episode", default="10,20,30,40,50,100", show_default=True)
 @click.option("--repeats", type=click.IntRange(min=2), default=10, show_default=True)
@@ -147,6 +158,10 @@ def variance(
     max_errors: int | None,
     quiet: bool,
     force: bool,
+    retry_errors: bool,
+    policy_service: bool,
+    max_batch: int,
+    max_wait_ms: float,
     out_dir: Path | None,
     trials_per_episode: str,
     repeats: int,
@@ -180,7 +195,11 @@ def variance(
         workers=workers,
         trial_timeout=trial_timeout,
         max_errors=max_errors,
+        policy_service=policy_service,
+        max_batch=max_batch,
+        max_wait_ms=max_wait_ms,
         force=force,
+        retry_errors=retry_errors,
     )
     name = policy_spec.split(":")[-1]
     out = out_dir or Path("reports") / f"variance-{base.scenario.name}-{name}"

@@ -56,7 +56,7 @@ def train(
 
     cfg = TrainConfig(
         variant=variant,
-        tasks=tuple(split_tasks(tasks) or ()),
+        tasks=tuple(split_tasks(tasks, required=True) or ()),
         out_dir=out_dir,
         epochs=tuple(split_ints(epochs, "--epochs")),
         demos_per_task=demos,

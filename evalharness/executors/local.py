@@ -33,6 +33,7 @@ class WorkerSpec:
     policy: str
     checkpoint: str | None
     policy_args: Mapping[str, Any]
+    token: str | None = None  # for a remote: policy (never recorded)
 
 
 def _env_key(trial: Trial) -> tuple[str, str]:
@@ -50,7 +51,7 @@ def worker_main(conn: Connection, spec: WorkerSpec) -> None:
 
     try:
         suite = load_adapter(spec.adapter)
-        policy = build_policy(spec.policy, spec.checkpoint, spec.policy_args)
+        policy = build_policy(spec.policy, spec.checkpoint, spec.policy_args, spec.token)
     except BaseException as exc:
         conn.send(
             (

@@ -14,7 +14,7 @@ numbers), which is what makes paired tests powerful. Never use a global RNG.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
@@ -76,3 +76,32 @@ class Policy(Protocol):
     def act(self, obs: Any) -> np.ndarray: ...
 
     def close(self) -> None: ...
+
+
+@dataclass(frozen=True)
+class ActRequest:
+    """One observation of one trial, as a batched policy receives it.
+
+    ctx: the trial's context; ``ctx.noise`` is that trial's own generator, advanced only by
+        this trial's requests, so a trial's actions never depend on its batch companions.
+    obs: the observation, as the suite adapter returned it.
+    state: a dict the caller keeps for this trial from its first request to its last (the
+        policy's per-trial memory: an observation history, running sums for trial_metrics).
+    """
+
+    ctx: TrialContext
+    obs: Any
+    state: dict[str, Any]
+
+
+@runtime_checkable
+class BatchPolicy(Protocol):
+    """The optional batched contract (the policy service prefers it when present).
+
+    ``act_batch(requests)`` returns one action (or action chunk) per request, in order; a batch
+    may mix trials at different steps. All per-trial memory lives in ``request.state``.
+    Optional: ``end_trial(ctx, state) -> dict[str, float]``, the trial's metrics when it ends.
+    The results for a request must be bit-identical whatever else is in the batch (see
+    the reference policies: they evaluate fixed-size padded blocks)."""
+
+    def act_batch(self, requests: Sequence[ActRequest]) -> list[np.ndarray]: ...

@@ -16,6 +16,7 @@ import hashlib
 import importlib
 import importlib.util
 import inspect
+import json
 import sys
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
@@ -148,6 +149,23 @@ def policy_modules(spec: str) -> list[str]:
     return [module] if module.startswith("evalharness.") else []
 
 
+def checkpoint_digest(path: str | None) -> str | None:
+    """SHA-256 of a checkpoint file (or of every file under a checkpoint directory)."""
+    if path is None:
+        return None
+    p = Path(path)
+    if not p.exists():
+        raise EvalHarnessError(f"checkpoint not found: {path}")
+    digest = hashlib.sha256()
+    files = [p] if p.is_file() else sorted(f for f in p.rglob("*") if f.is_file())
+    for f in files:
+        digest.update(str(f.relative_to(p) if p.is_dir() else f.name).encode())
+        with open(f, "rb") as fh:
+            for block in iter(lambda: fh.read(1 << 20), b""):
+                digest.update(block)
+    return "sha256:" + digest.hexdigest()
+
+
 FRAMEWORKS = ("torch", "jax", "jaxlib", "scipy", "statsmodels")
 
 
@@ -165,16 +183,44 @@ def _distribution_of(module: str) -> tuple[str | None, str | None]:
     return dists[0], version(dists[0])
 
 
+def _sources_under(directory: Path) -> dict[str, Any]:
+    """Digest of the Python modules imported from `directory` (the plugin file and the modules
+    next to it it imported, or an editable package's modules): changing any of them changes
+    the digest. Called after the policy was built."""
+    files = {}
+    for module in list(sys.modules.values()):
+        origin = getattr(module, "__file__", None)
+        if not origin or not origin.endswith(".py"):
+            continue
+        path = Path(origin).resolve()
+        if directory in path.parents:
+            files[path.relative_to(directory).as_posix()] = _file_sha256(path)
+    blob = json.dumps(dict(sorted(files.items())), separators=(",", ":")).encode()
+    return {"files": sorted(files), "sha256": "sha256:" + hashlib.sha256(blob).hexdigest()}
+
+
+def _editable(dist: Any) -> bool:
+    try:
+        info = json.loads(dist.read_text("direct_url.json") or "{}")
+    except (OSError, ValueError):
+        return False
+    return bool(info.get("dir_info", {}).get("editable"))
+
+
 def code_identity(spec: str) -> dict[str, Any]:
     """What identifies the code behind a policy spec, recorded in the run info so that
     `--resume` refuses a changed policy: a ``path/file.py`` plugin's SHA-256; an entry-point
     plugin's distribution and version; a module's distribution and version (and its file's
-    SHA-256 when it is not in an installed distribution); plus the versions of the numerical
+    SHA-256 when it is not in an installed distribution); for a file plugin and an editable
+    distribution also the digest of the modules imported from its directory (see
+    `_sources_under`: call this after building the policy); plus the versions of the numerical
     frameworks that are installed (torch, jax, jaxlib, scipy, statsmodels). Never imports the
     policy."""
     from importlib.metadata import PackageNotFoundError, version
 
     identity: dict[str, Any] = {}
+    if spec.startswith("remote:"):
+        return identity  # the server reports the served policy's identity (see service/)
     if spec.startswith("plugin:"):
         ep = _entry_points().get(spec.removeprefix("plugin:"))
         if ep is not None:
@@ -182,12 +228,19 @@ def code_identity(spec: str) -> dict[str, Any]:
             if ep.dist is not None:
                 identity["distribution"] = ep.dist.name
                 identity["version"] = ep.dist.version
+                found = importlib.util.find_spec(ep.module)
+                origin = getattr(found, "origin", None)
+                own = ep.dist.name == "evalharness"  # built-ins: the harness version says it
+                if _editable(ep.dist) and origin and not own:  # the version stays as code changes
+                    identity["sources"] = _sources_under(Path(origin).resolve().parent)
     else:
         target = spec.rpartition(":")[0]
         if target.endswith(".py") or "/" in target:
             path = Path(target)
             identity["file"] = path.name
             identity["sha256"] = _file_sha256(path) if path.is_file() else None
+            if path.is_file():
+                identity["sources"] = _sources_under(path.resolve().parent)
         else:
             dist, ver = _distribution_of(target)
             identity.update(module=target, distribution=dist, version=ver)
@@ -225,10 +278,37 @@ def parse_policy_args(pairs: tuple[str, ...] | list[str]) -> dict[str, Any]:
     return args
 
 
+def policy_identity(
+    spec: str, checkpoint: str | None, args: Mapping[str, Any] | None
+) -> dict[str, Any]:
+    """What identifies a local policy in run files: spec, args, checkpoint (path and content
+    digest) and code identity."""
+    return {
+        "spec": spec,
+        "args": dict(args or {}),
+        "checkpoint": checkpoint,
+        "checkpoint_digest": checkpoint_digest(checkpoint),
+        "code": code_identity(spec),
+    }
+
+
 def build_policy(
-    spec: str, checkpoint: str | None = None, args: Mapping[str, Any] | None = None
+    spec: str,
+    checkpoint: str | None = None,
+    args: Mapping[str, Any] | None = None,
+    token: str | None = None,
 ) -> Any:
-    """Resolve and construct a policy: ``factory(checkpoint, **args)``."""
+    """Resolve and construct a policy: ``factory(checkpoint, **args)``; for ``remote:HOST:PORT``
+    a `RemotePolicy` connected with `token` (default: $EVALHARNESS_TOKEN)."""
+    if spec.startswith("remote:"):
+        if checkpoint is not None or args:
+            raise EvalHarnessError(
+                "a remote policy's checkpoint and arguments are the server's: pass them to"
+                " `evalharness serve`, not to the client"
+            )
+        from evalharness.service.client import RemotePolicy
+
+        return RemotePolicy(spec, token)
     factory = resolve_policy(spec)
     kwargs = dict(args or {})
     try:
@@ -237,4 +317,11 @@ def build_policy(
         raise EvalHarnessError(f"policy {spec!r} rejected its arguments: {exc}") from None
     except ValueError:  # no signature available (builtins): let the call decide
         pass
-    return factory(checkpoint, **kwargs)
+    try:
+        return factory(checkpoint, **kwargs)
+    except EvalHarnessError:
+        raise
+    except Exception as exc:  # the plugin's own failure: a one-line error, not a crash of ours
+        raise EvalHarnessError(
+            f"policy {spec!r} failed to build: {type(exc).__name__}: {exc}"
+        ) from None

@@ -107,6 +107,16 @@ def _stage_table(rows: Sequence[StageRow]) -> tuple[list[str], list[list[str]]]:
     return headers, body
 
 
+def _stage_scope(report: CompareReport) -> str:
+    covered = report.stages[0].tasks
+    all_tasks = [t.task for t in report.comparisons[0].tasks] if report.comparisons else []
+    left = [t for t in all_tasks if t not in covered]
+    text = f"stage table over {', '.join(covered)}"
+    if left:
+        text += f"; not in it (a stage flag missing): {', '.join(left)}"
+    return text + "; - = no trial reached the previous stage."
+
+
 STAGE_NOTE = (
     "each stage rate is conditional on the previous stage (x | y: P(x given y)); n: the paired"
     " trials that report every stage flag (tasks without one of the flags are left out);"
@@ -135,6 +145,7 @@ def render_text(report: CompareReport) -> str:
             "stages:",
             render(headers, body, align="l" + "r" * (len(headers) - 1)),
             STAGE_NOTE,
+            _stage_scope(report),
         ]
     return "\n".join(out)
 
@@ -153,6 +164,8 @@ def render_markdown(report: CompareReport) -> str:
             md_table(headers, body),
             "",
             STAGE_NOTE[0].upper() + STAGE_NOTE[1:],
+            "",
+            _stage_scope(report)[0].upper() + _stage_scope(report)[1:],
         ]
     return "\n".join(out) + "\n"
 
@@ -188,6 +201,7 @@ def render_html(report: CompareReport) -> str:
         parts.append("<p><b>Stages</b></p>")
         parts.append(_html_table(headers, body))
         parts.append(f"<p>{escape(STAGE_NOTE[0].upper() + STAGE_NOTE[1:])}</p>")
+        parts.append(f"<p>{escape(_stage_scope(report))}</p>")
     return "\n".join([*parts, "</body></html>", ""])
 
 

@@ -8,12 +8,13 @@ Checkpoint layout (written by `evalharness-train`): ``<dir>/<variant>/epoch_<N>.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 
 from evalharness.errors import EvalHarnessError
-from evalharness.policies import TrialContext
+from evalharness.policies import ActRequest, TrialContext
 from evalharness.policies.learned import torch_missing
 from evalharness.policies.learned.tokens import geometric_tokens, visual_tokens
 
@@ -32,15 +33,30 @@ def load_checkpoint(path: str) -> dict[str, Any]:
     return data
 
 
+BLOCK = 8  # rows of every network evaluation (see LearnedPolicy)
+
+
 class LearnedPolicy:
     """A trained flow-matching policy. All randomness comes from ``ctx.noise``: the initial
     action noise of every chunk and the geometric reconstruction noise (``geom_noise``, metres
-    of Gaussian error on the 3D points; recorded per trial as the metric ``geom_rmse``)."""
+    of Gaussian error on the 3D points; recorded per trial as the metric ``geom_rmse``).
+
+    Batched and batch-invariant: ``act_batch`` evaluates the network on blocks of exactly
+    ``BLOCK`` rows, padding the last block with zeros, and ``act`` is a batch of one. A batched
+    matmul's rounding depends on its shapes (measured here: rows of a batch of 2 differ from
+    the same rows alone by up to 3e-7), never on the other rows' values, so fixed shapes make a
+    trial's actions identical whether it is evaluated alone, in-process, or batched with any
+    other trials by the policy service. ``device`` ("cpu", "cuda", "cuda:1", ...) places the
+    model; bit-identity across devices is not promised."""
 
     variant = ""
 
     def __init__(
-        self, checkpoint: str | None = None, geom_noise: float = 0.0, euler_steps: int | None = None
+        self,
+        checkpoint: str | None = None,
+        geom_noise: float = 0.0,
+        euler_steps: int | None = None,
+        device: str = "cpu",
     ) -> None:
         reason = torch_missing()
         if reason:
@@ -62,15 +78,21 @@ class LearnedPolicy:
             )
         if euler_steps is not None:
             cfg = dataclasses.replace(cfg, euler_steps=int(euler_steps))
+        try:
+            self.device = torch.device(device)
+        except RuntimeError as exc:
+            raise EvalHarnessError(
+                f"plugin {self.variant!r}: bad device {device!r}: {exc}"
+            ) from None
         torch.set_num_threads(1)  # parallelism comes from workers; fixed threads, fixed numerics
         self.net = FlowPolicyNet(cfg)
         self.net.load_state_dict(data["state_dict"])
         self.net.eval()
+        self.net.to(self.device)
         self.cfg = cfg
         self.geom_noise = float(geom_noise)
         self.epoch = data.get("epoch")
-        self._ctx: TrialContext | None = None
-        self._sq_err: list[float] = []
+        self._request: ActRequest | None = None
 
     @classmethod
     def unavailable_reason(cls) -> str | None:
@@ -93,36 +115,63 @@ class LearnedPolicy:
 
     def reset(self, ctx: TrialContext) -> None:
         self.validate(ctx.adapter, (ctx.task,))
-        self._ctx = ctx
-        self._task = self.cfg.tasks.index(ctx.task)
-        self._sq_err = []
+        self._request = ActRequest(ctx, None, {})
 
     def act(self, obs: Any) -> np.ndarray:
+        assert self._request is not None, "reset() must be called before act()"
+        return self.act_batch([dataclasses.replace(self._request, obs=obs)])[0]
+
+    def act_batch(self, requests: Sequence[ActRequest]) -> list[np.ndarray]:
+        """One action chunk (chunk, 4) per request. Each request draws its geometric noise, then
+        its initial action noise, from its own ``ctx.noise``, in that order."""
         import torch
 
-        assert self._ctx is not None, "reset() must be called before act()"
-        ctx = self._ctx
-        visual = torch.as_tensor(visual_tokens(obs), dtype=torch.float32)[None]
-        geometric = None
-        if self.cfg.variant != "baseline":
-            tokens, rmse = geometric_tokens(obs, self.geom_noise, ctx.noise)
-            self._sq_err.append(rmse**2)
-            geometric = torch.as_tensor(tokens, dtype=torch.float32)[None]
-        eps = torch.as_tensor(
-            ctx.noise.standard_normal((1, self.cfg.chunk, 4)), dtype=torch.float32
-        )
-        task = torch.tensor([self._task])
-        chunk = self.net.sample(visual, geometric, task, eps)[0].double().numpy()
-        return np.clip(chunk, ctx.action_low, ctx.action_high)
+        visual, geometric, eps, tasks = [], [], [], []
+        for req in requests:
+            self.validate(req.ctx.adapter, (req.ctx.task,))
+            visual.append(visual_tokens(req.obs))
+            if self.cfg.variant != "baseline":
+                tokens, rmse = geometric_tokens(req.obs, self.geom_noise, req.ctx.noise)
+                req.state.setdefault("sq_err", []).append(rmse**2)
+                geometric.append(tokens)
+            eps.append(req.ctx.noise.standard_normal((self.cfg.chunk, 4)))
+            tasks.append(self.cfg.tasks.index(req.ctx.task))
+        out: list[np.ndarray] = []
+        for start in range(0, len(requests), BLOCK):
+            rows = slice(start, min(start + BLOCK, len(requests)))
+            g = self._block(geometric[rows], torch.float32) if geometric else None
+            sampled = self.net.sample(
+                self._block(visual[rows], torch.float32),
+                g,
+                self._block(tasks[rows], torch.long),
+                self._block(eps[rows], torch.float32),
+            )
+            chunks = sampled[: rows.stop - rows.start].double().cpu().numpy()
+            for req, chunk in zip(requests[rows], chunks, strict=True):
+                out.append(np.clip(chunk, req.ctx.action_low, req.ctx.action_high))
+        return out
 
-    def trial_metrics(self) -> dict[str, float]:
+    def _block(self, items: list[Any], dtype: Any) -> Any:
+        """`items` stacked and zero-padded to exactly BLOCK rows, as a tensor on the device."""
+        import torch
+
+        stacked = np.stack(items)
+        pad = np.zeros((BLOCK - len(stacked), *stacked.shape[1:]), stacked.dtype)
+        return torch.as_tensor(np.concatenate([stacked, pad]), dtype=dtype).to(self.device)
+
+    def end_trial(self, ctx: TrialContext, state: dict[str, Any]) -> dict[str, float]:
         if self.cfg.variant == "baseline":
             return {}
-        rmse = float(np.sqrt(np.mean(self._sq_err))) if self._sq_err else 0.0
+        sq = state.get("sq_err", [])
+        rmse = float(np.sqrt(np.mean(sq))) if sq else 0.0
         return {"geom_rmse": rmse, "geom_noise_std": self.geom_noise}
 
+    def trial_metrics(self) -> dict[str, float]:
+        assert self._request is not None
+        return self.end_trial(self._request.ctx, self._request.state)
+
     def close(self) -> None:
-        self._ctx = None
+        self._request = None
 
 
 class Baseline(LearnedPolicy):
