@@ -25,7 +25,13 @@ from evalharness.record.reader import trial_key_string as key_string_of
 from evalharness.record.writer import RunWriter, copy_run
 from evalharness.rollout import OK, TrialRecord
 from evalharness.scenarios import Scenario, Trial, key_string
-from evalharness.service.local import TOKEN_ENV, LocalService, ServiceError, start_local_service
+from evalharness.service.local import (
+    START_TIMEOUT,
+    TOKEN_ENV,
+    LocalService,
+    ServiceError,
+    start_local_service,
+)
 from evalharness.suites import (
     Suite,
     adapter_modules,
@@ -288,7 +294,8 @@ def prepare(cfg: RunConfig) -> PreparedRun:
         if service is not None or remote:
             target = service.spec if service is not None else cfg.policy
             token = service.token if service is not None else os.environ.get(TOKEN_ENV)
-            spec = WorkerSpec(cfg.scenario.adapter, target, None, {}, token)
+            wait = START_TIMEOUT if service is not None else None
+            spec = WorkerSpec(cfg.scenario.adapter, target, None, {}, token, wait)
             preload = adapter_modules(cfg.scenario.adapter)
         else:
             spec = WorkerSpec(
@@ -299,6 +306,8 @@ def prepare(cfg: RunConfig) -> PreparedRun:
         executor.start(len(trials))  # workers start up while the inputs are validated here
         suite = load_adapter(cfg.scenario.adapter)
         check_tasks(suite, cfg.scenario.task_names, cfg.scenario.name)
+        if service is not None:
+            service.wait_ready()  # the policy loads while the workers start
         # fail fast: in-process, a copy of the policy is built here; a served policy is asked
         try:
             policy = build_policy(spec.policy, spec.checkpoint, spec.policy_args, spec.token)

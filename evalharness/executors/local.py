@@ -34,6 +34,7 @@ class WorkerSpec:
     checkpoint: str | None
     policy_args: Mapping[str, Any]
     token: str | None = None  # for a remote: policy (never recorded)
+    connect_wait: float | None = None  # a policy service still starting: wait for it
 
 
 def _env_key(trial: Trial) -> tuple[str, str]:
@@ -51,7 +52,9 @@ def worker_main(conn: Connection, spec: WorkerSpec) -> None:
 
     try:
         suite = load_adapter(spec.adapter)
-        policy = build_policy(spec.policy, spec.checkpoint, spec.policy_args, spec.token)
+        policy = build_policy(
+            spec.policy, spec.checkpoint, spec.policy_args, spec.token, spec.connect_wait
+        )
     except BaseException as exc:
         conn.send(
             (

@@ -297,9 +297,11 @@ def build_policy(
     checkpoint: str | None = None,
     args: Mapping[str, Any] | None = None,
     token: str | None = None,
+    connect_wait: float | None = None,
 ) -> Any:
     """Resolve and construct a policy: ``factory(checkpoint, **args)``; for ``remote:HOST:PORT``
-    a `RemotePolicy` connected with `token` (default: $EVALHARNESS_TOKEN)."""
+    a `RemotePolicy` connected with `token` (default: $EVALHARNESS_TOKEN), waiting up to
+    `connect_wait` seconds for a server that is still starting."""
     if spec.startswith("remote:"):
         if checkpoint is not None or args:
             raise EvalHarnessError(
@@ -308,7 +310,7 @@ def build_policy(
             )
         from evalharness.service.client import RemotePolicy
 
-        return RemotePolicy(spec, token)
+        return RemotePolicy(spec, token, connect_wait)
     factory = resolve_policy(spec)
     kwargs = dict(args or {})
     try:

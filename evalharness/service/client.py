@@ -48,11 +48,19 @@ class Connection:
     """One authenticated websocket to a policy server; `request` sends a message and returns
     the reply (raising ServiceError on a lost connection, RemoteError on an error reply)."""
 
-    def __init__(self, host: str, port: int, token: str | None, retries: int = RETRIES) -> None:
+    def __init__(
+        self,
+        host: str,
+        port: int,
+        token: str | None,
+        retries: int = RETRIES,
+        wait: float | None = None,
+    ) -> None:
         self.host, self.port = host, port
         self.address = f"{host}:{port}"
         self.token = token
         self.retries = retries
+        self.wait = wait  # first connection: keep trying this long (a policy still loading)
         self.welcome: dict[str, Any] = {}
         self._ws: Any = None
         self.connect()
@@ -63,9 +71,17 @@ class Connection:
 
         last: Exception | None = None
         host = f"[{self.host}]" if ":" in self.host else self.host
-        for attempt in range(self.retries + 1):
+        deadline = time.monotonic() + (self.wait or 0.0)
+        attempt = 0
+        while True:
             if attempt:
-                time.sleep(BACKOFF * 2 ** (attempt - 1))
+                if attempt > self.retries and time.monotonic() > deadline:
+                    raise ServiceError(
+                        f"policy server {self.address}: cannot connect after {attempt}"
+                        f" attempts ({type(last).__name__}: {last})"
+                    )
+                time.sleep(min(BACKOFF * 2 ** (attempt - 1), 1.0 if self.wait else 60.0))
+            attempt += 1
             try:
                 ws = connect(
                     f"ws://{host}:{self.port}",
@@ -77,11 +93,7 @@ class Connection:
                 break
             except (OSError, TimeoutError, InvalidHandshake, InvalidURI) as exc:
                 last = exc
-        else:
-            raise ServiceError(
-                f"policy server {self.address}: cannot connect after {self.retries + 1}"
-                f" attempts ({type(last).__name__}: {last})"
-            )
+        self.wait = None  # reconnections later use the bounded retries
         self._ws = ws
         hello = {"type": "hello", "protocol": wire.PROTOCOL_VERSION, "token": self.token or ""}
         reply = self._exchange(hello)
@@ -142,9 +154,10 @@ def _key(ctx: TrialContext) -> str:
 class RemotePolicy:
     """The Policy contract, served by a policy server (see the module doc)."""
 
-    def __init__(self, spec: str, token: str | None = None) -> None:
+    def __init__(self, spec: str, token: str | None = None, wait: float | None = None) -> None:
         host, port = parse_address(spec)
-        self.conn = Connection(host, port, token if token is not None else os.getenv(TOKEN_ENV))
+        token = token if token is not None else os.getenv(TOKEN_ENV)
+        self.conn = Connection(host, port, token, wait=wait)
         self._trial: str | None = None
         self._latency_log = os.environ.get(LATENCY_ENV)
         self.latencies: list[float] = []  # act round trips (s), kept when LATENCY_ENV is set

@@ -13,6 +13,7 @@ import math
 import os
 import secrets
 import shutil
+import socket
 import subprocess
 import sys
 import tempfile
@@ -69,6 +70,23 @@ class LocalService:
     def spec(self) -> str:
         return f"remote:127.0.0.1:{self.port}"
 
+    def wait_ready(self, timeout: float = START_TIMEOUT) -> None:
+        """Return once the service listens; EvalHarnessError with its error line if it died."""
+        ready = self.log.parent / "ready.json"
+        deadline = time.monotonic() + timeout
+        while not ready.exists():
+            if self.process.poll() is not None:
+                lines = self.log.read_text(errors="replace").strip().splitlines()
+                code = self.process.returncode
+                reason = lines[-1].removeprefix("error: ") if lines else f"exit code {code}"
+                raise EvalHarnessError(f"the policy service did not start: {reason}")
+            if time.monotonic() > deadline:
+                self.process.kill()
+                raise EvalHarnessError(f"the policy service did not start in {timeout:.0f} s")
+            time.sleep(0.05)
+        if int(json.loads(ready.read_text())["port"]) != self.port:
+            raise EvalHarnessError("the policy service listens on an unexpected port")
+
     def stop(self) -> None:
         if self.process.poll() is None:
             self.process.terminate()
@@ -87,9 +105,13 @@ def start_local_service(
     max_batch: int,
     max_wait_ms: float,
 ) -> LocalService:
-    """Start the policy process and wait until it serves; EvalHarnessError with its own error
-    line if it cannot build the policy."""
+    """Start the policy process on a free port and return at once (its address is known, so
+    the simulator workers start meanwhile and connect when it listens); `wait_ready` then waits
+    for it, or raises EvalHarnessError with the process's own error line."""
     token = secrets.token_urlsafe(32)
+    with socket.socket() as probe:  # a free port now; the service binds it a moment later
+        probe.bind(("127.0.0.1", 0))
+        port = int(probe.getsockname()[1])
     workdir = Path(tempfile.mkdtemp(prefix="evalharness-service-"))
     ready, log = workdir / "ready.json", workdir / "service.log"
     command = [sys.executable, "-m", "evalharness", "serve", "--policy", policy]
@@ -99,7 +121,7 @@ def start_local_service(
         command += ["--policy-arg", f"{key}={toml_value(value)}"]
     command += [
         "--port",
-        "0",
+        str(port),
         "--max-batch",
         str(max_batch),
         "--max-wait-ms",
@@ -117,18 +139,4 @@ def start_local_service(
         process = subprocess.Popen(
             command, env=env, stdout=subprocess.DEVNULL, stderr=err, start_new_session=True
         )
-    deadline = time.monotonic() + START_TIMEOUT
-    while not ready.exists():
-        if process.poll() is not None:
-            lines = log.read_text(errors="replace").strip().splitlines()
-            reason = (
-                lines[-1].removeprefix("error: ") if lines else f"exit code {process.returncode}"
-            )
-            raise EvalHarnessError(f"the policy service did not start: {reason}")
-        if time.monotonic() > deadline:
-            process.kill()
-            raise EvalHarnessError(f"the policy service did not start in {START_TIMEOUT:.0f} s")
-        time.sleep(0.05)
-    port = int(json.loads(ready.read_text())["port"])
-    ready.unlink()
     return LocalService(process, port, token, log)

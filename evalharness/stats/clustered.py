@@ -7,6 +7,7 @@ cluster as the unit, which is what a claim about the population of scenes needs.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -52,14 +53,15 @@ def obuchowski(b: Counts, c: Counts) -> ClusteredResult:
 
 
 def durkalski(b: Counts, c: Counts, n: Counts) -> ClusteredResult:
-    """Durkalski et al. (2003): X2 = (sum D_k / n_k)^2 / sum (D_k / n_k)^2 against chi2(1)."""
+    """Durkalski et al. (2003): X2 = (sum D_k / n_k)^2 / sum (D_k / n_k)^2 against chi2(1).
+    p = 1 with fewer than two clusters (as Obuchowski) or when every D_k is 0."""
     dk = _arrays(b, c)
     nk = np.asarray(n, dtype=float)
     if nk.shape != dk.shape or (nk <= 0).any():
         raise ValueError("n must hold a positive pair count per cluster")
     r = dk / nk
     ss = float(np.sum(r**2))
-    if ss == 0:
+    if len(dk) < 2 or ss == 0:  # one cluster carries no between-cluster variance: no test
         return ClusteredResult(0.0, 1.0, "durkalski", len(dk))
     x2 = float(np.sum(r)) ** 2 / ss
     return ClusteredResult(x2, float(stats.chi2.sf(x2, 1)), "durkalski", len(dk))
@@ -71,21 +73,82 @@ def sign_flip(
     seed: int = 0,
     resamples: int = 20_000,
     exact_up_to: int = 16,
+    alternative: str = "two-sided",
 ) -> ClusteredResult:
     """Cluster sign-flip permutation test of sum D_k = 0: under H0 each cluster's D_k is
     symmetric about 0. Exact enumeration of all 2^K flips when K <= exact_up_to, else
-    `resamples` random flips from a generator seeded with `seed` (p = (hits + 1)/(R + 1))."""
+    `resamples` random flips from a generator seeded with `seed` (p = (hits + 1)/(R + 1)).
+    alternative: "two-sided" (|sum|), "greater" (H1 sum D_k > 0: A better) or "less"."""
     dk = _arrays(b, c)
     k = len(dk)
-    observed = abs(float(np.sum(dk)))
-    if k == 0 or observed == 0:
+    sign = {"two-sided": 0.0, "greater": 1.0, "less": -1.0}[alternative]
+    total = float(np.sum(dk))
+    observed = abs(total) if not sign else sign * total
+
+    def stat(sums: np.ndarray) -> np.ndarray:
+        return np.abs(sums) if not sign else sign * sums
+
+    if k == 0 or (not sign and observed == 0):
         return ClusteredResult(observed, 1.0, "sign-flip", k)
     if k <= exact_up_to:
         signs = 1 - 2 * ((np.arange(2**k)[:, None] >> np.arange(k)) & 1)
-        sums = np.abs(signs @ dk)
-        p = float(np.mean(sums >= observed - 1e-9))
+        p = float(np.mean(stat(signs @ dk) >= observed - 1e-9))
         return ClusteredResult(observed, p, "sign-flip", k)
     rng = np.random.Generator(np.random.PCG64(seed))
     signs = rng.choice(np.array([-1.0, 1.0]), size=(resamples, k))
-    hits = int(np.sum(np.abs(signs @ dk) >= observed - 1e-9))
+    hits = int(np.sum(stat(signs @ dk) >= observed - 1e-9))
     return ClusteredResult(observed, (hits + 1) / (resamples + 1), "sign-flip", k, resamples)
+
+
+def sign_flip_min_p(
+    n_clusters: int,
+    alternative: str = "two-sided",
+    resamples: int = 20_000,
+    exact_up_to: int = 16,
+) -> float:
+    """The smallest p the sign-flip test can give with K clusters (all D_k of one sign):
+    2 / 2^K two-sided, 1 / 2^K one-sided (exact enumeration), 1/(R + 1) with random flips.
+    With 5 scenes it is 1/16 = 0.0625: no outcome reaches alpha = 0.05."""
+    if n_clusters <= 0:
+        return 1.0
+    if n_clusters > exact_up_to:
+        return 1 / (resamples + 1)
+    return min(1.0, (2.0 if alternative == "two-sided" else 1.0) / 2**n_clusters)
+
+
+def cluster_robust(
+    successes: Counts, trials: Counts, confidence: float = 0.95
+) -> tuple[float, float, float]:
+    """A success rate over clusters (scenes) and its cluster-robust interval, for the scene
+    population: the ratio estimate sum y_k / sum n_k with the CR1 sandwich variance
+    K/(K-1) sum (y_k - p n_k)^2 / (sum n_k)^2 and a t interval with K - 1 degrees of freedom,
+    clipped to [0, 1]. Trials of one scene are not independent draws from the population;
+    Wilson's interval, which treats them so, covers far less than it claims (simulated in the
+    tests). Returns (estimate, low, high); (nan, 0, 1) with fewer than two clusters."""
+    y, n = np.asarray(successes, dtype=float), np.asarray(trials, dtype=float)
+    estimate, low, high = _ratio_interval(y, n, confidence)
+    return estimate, max(0.0, low), min(1.0, high)
+
+
+def cluster_robust_difference(
+    success_a: Counts, success_b: Counts, trials: Counts, confidence: float = 0.95
+) -> tuple[float, float, float]:
+    """The paired difference (B - A) of success rates over clusters, sum (y_Bk - y_Ak) /
+    sum n_k, with the same CR1 t interval as `cluster_robust`, clipped to [-1, 1]."""
+    ya, yb = np.asarray(success_a, dtype=float), np.asarray(success_b, dtype=float)
+    estimate, low, high = _ratio_interval(yb - ya, np.asarray(trials, dtype=float), confidence)
+    return estimate, max(-1.0, low), min(1.0, high)
+
+
+def _ratio_interval(y: np.ndarray, n: np.ndarray, confidence: float) -> tuple[float, float, float]:
+    if y.shape != n.shape or y.ndim != 1 or (n <= 0).any():
+        raise ValueError("need one positive trial count per cluster")
+    k, total = len(y), float(np.sum(n))
+    if k == 0:
+        return float("nan"), -1.0, 1.0
+    estimate = float(np.sum(y)) / total
+    if k < 2:
+        return estimate, -1.0, 1.0
+    var = k / (k - 1) * float(np.sum((y - estimate * n) ** 2)) / total**2
+    half = float(stats.t.ppf(1 - (1 - confidence) / 2, k - 1)) * math.sqrt(var)
+    return estimate, estimate - half, estimate + half

@@ -6,10 +6,13 @@ succeeds, c = pairs where only B succeeds (a and d carry no information about th
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Literal
 
+import numpy as np
 from scipy import stats
+from scipy.special import gammaln, logsumexp
 
 Method = Literal["auto", "exact", "yates", "chi2", "midp"]
 METHODS: tuple[str, ...] = ("auto", "exact", "yates", "chi2", "midp")
@@ -38,9 +41,25 @@ class McNemarResult:
         return self.b + self.c
 
 
+_TINY = 1e-250  # below this, the binomial tail is summed in log space (binom.cdf underflows)
+
+
+def half_binom_cdf(k: int, n: int) -> float:
+    """P(X <= k) for X ~ Bin(n, 1/2), accurate into the far tail: scipy's cdf returns 0 for
+    P(X <= 21 | n = 1136) = 2.58e-298; there the pmf terms are summed with logsumexp."""
+    if k < 0:
+        return 0.0
+    value = float(stats.binom.cdf(k, n, 0.5))
+    if value > _TINY:
+        return value
+    i = np.arange(k + 1)
+    log_pmf = gammaln(n + 1) - gammaln(i + 1) - gammaln(n - i + 1) - n * math.log(2)
+    return float(np.exp(logsumexp(log_pmf)))
+
+
 def _exact_p(b: int, c: int) -> float:
     n = b + c
-    return min(1.0, 2.0 * float(stats.binom.cdf(min(b, c), n, 0.5)))
+    return min(1.0, 2.0 * half_binom_cdf(min(b, c), n))
 
 
 def mcnemar(
@@ -72,26 +91,67 @@ def mcnemar(
         return McNemarResult(b, c, float(min(b, c)), _exact_p(b, c), used, method)
     if used == "midp":
         point = float(stats.binom.pmf(b, n, 0.5))
-        p = 1.0 - point / 2 if b == c else _exact_p(b, c) - point
+        # 2 P(X < min) + P(X = min): the exact p minus the point mass, without the cancellation
+        # that makes "exact - point" negative in the far tail
+        p = 1.0 - point / 2 if b == c else 2.0 * half_binom_cdf(min(b, c) - 1, n) + point
         return McNemarResult(b, c, float(min(b, c)), min(1.0, p), used, method)
     x2 = max(abs(b - c) - 1, 0) ** 2 / n if used == "yates" else (b - c) ** 2 / n
     return McNemarResult(b, c, float(x2), float(stats.chi2.sf(x2, 1)), used, method)
 
 
 def smallest_p(
-    n_discordant: int, method: str = "auto", threshold: int = DEFAULT_THRESHOLD
+    n_discordant: int,
+    method: str = "auto",
+    threshold: int = DEFAULT_THRESHOLD,
+    alternative: str = "two-sided",
 ) -> float:
     """The smallest p value the test can give with `n_discordant` = b + c pairs (at the most
     extreme split b = n, c = 0). When it is >= alpha no outcome can be significant: a test that
     could never reject says nothing about a regression."""
-    return mcnemar(n_discordant, 0, method, threshold).p_value
+    if alternative == "two-sided":
+        return mcnemar(n_discordant, 0, method, threshold).p_value
+    return mcnemar_one_sided(n_discordant, 0, "greater", method, threshold).p_value
 
 
 def min_discordant(
-    alpha: float, method: str = "auto", threshold: int = DEFAULT_THRESHOLD, limit: int = 10_000
+    alpha: float,
+    method: str = "auto",
+    threshold: int = DEFAULT_THRESHOLD,
+    limit: int = 10_000,
+    alternative: str = "two-sided",
 ) -> int:
     """The fewest discordant pairs with which the test can reach p < alpha."""
     for n in range(1, limit + 1):
-        if smallest_p(n, method, threshold) < alpha:
+        if smallest_p(n, method, threshold, alternative) < alpha:
             return n
     raise ValueError(f"no number of discordant pairs up to {limit} reaches p < {alpha}")
+
+
+ALTERNATIVES = ("two-sided", "greater", "less")
+
+
+def mcnemar_one_sided(
+    b: int, c: int, alternative: str, method: str = "auto", threshold: int = DEFAULT_THRESHOLD
+) -> McNemarResult:
+    """One-sided McNemar: alternative "greater" is H1 b > c (A succeeds alone more often than
+    B: B is worse), "less" is H1 b < c. The same methods and auto rule as `mcnemar`:
+    exact P(X >= b) with X ~ Bin(b + c, 1/2); midp P(X > b) + P(X = b)/2; yates
+    z = (b - c - 1)/sqrt(b + c); chi2 z = (b - c)/sqrt(b + c), p = P(Z >= z). A one-sided test at
+    alpha has level alpha for its direction; "two-sided p < alpha and the right sign" has alpha/2.
+    """
+    if alternative not in ("greater", "less"):
+        raise ValueError(f"alternative must be 'greater' or 'less', got {alternative!r}")
+    two = mcnemar(b, c, method, threshold)  # validates, resolves auto
+    hi, lo = (b, c) if alternative == "greater" else (c, b)
+    n = b + c
+    if n == 0:
+        return McNemarResult(b, c, None, 1.0, "none", method)
+    used = two.method
+    if used == "exact":
+        p = half_binom_cdf(lo, n)
+    elif used == "midp":
+        p = half_binom_cdf(lo - 1, n) + 0.5 * float(stats.binom.pmf(lo, n, 0.5))
+    else:
+        z = (hi - lo - (1 if used == "yates" else 0)) / math.sqrt(n)
+        p = float(stats.norm.sf(z))
+    return McNemarResult(b, c, two.statistic, min(1.0, p), used, method)

@@ -13,7 +13,7 @@ from statistics import NormalDist
 import numpy as np
 from scipy import stats
 
-from evalharness.stats.mcnemar import DEFAULT_THRESHOLD, METHODS
+from evalharness.stats.mcnemar import DEFAULT_THRESHOLD, METHODS, half_binom_cdf
 
 
 def _check(p10: float, p01: float) -> tuple[float, float]:
@@ -34,6 +34,16 @@ def connor_pairs(p10: float, p01: float, alpha: float = 0.05, power: float = 0.8
     return (z_a * math.sqrt(psi) + z_b * math.sqrt(psi - delta**2)) ** 2 / delta**2
 
 
+def _tail(k: np.ndarray, n: int) -> np.ndarray:
+    """P(X <= k) for X ~ Bin(n, 1/2), elementwise, accurate in the far tail (see
+    mcnemar.half_binom_cdf)."""
+    cdf = np.asarray(stats.binom.cdf(k, n, 0.5), dtype=float)
+    tiny = (cdf <= 1e-250) & (k >= 0)
+    if tiny.any():
+        cdf[tiny] = [half_binom_cdf(int(x), n) for x in k[tiny]]
+    return cdf
+
+
 def _p_values(d: int, method: str, threshold: int) -> np.ndarray:
     """Two-sided McNemar p values for every b in 0..d with b + c = d (vectorised)."""
     b = np.arange(d + 1)
@@ -44,11 +54,12 @@ def _p_values(d: int, method: str, threshold: int) -> np.ndarray:
     if method == "auto":
         used = "exact" if d < threshold else "yates"
     if used in ("exact", "midp"):
-        exact = np.minimum(1.0, 2 * stats.binom.cdf(np.minimum(b, c), d, 0.5))
+        low = np.minimum(b, c)
+        exact = np.minimum(1.0, 2 * _tail(low, d))
         if used == "exact":
             return exact
         point = stats.binom.pmf(b, d, 0.5)
-        return np.where(b == c, 1 - point / 2, exact - point)
+        return np.where(b == c, 1 - point / 2, 2 * _tail(low - 1, d) + point)
     x2 = np.maximum(np.abs(b - c) - 1, 0) ** 2 / d if used == "yates" else (b - c) ** 2 / d
     return stats.chi2.sf(x2, 1)
 
