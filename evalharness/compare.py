@@ -18,9 +18,17 @@ import pandas as pd
 
 from evalharness.errors import EvalHarnessError
 from evalharness.record.reader import Run
-from evalharness.stats.clustered import ClusteredResult, durkalski, obuchowski, sign_flip
+from evalharness.stats.clustered import (
+    ClusteredResult,
+    cluster_robust,
+    cluster_robust_difference,
+    durkalski,
+    obuchowski,
+    sign_flip,
+    sign_flip_min_p,
+)
 from evalharness.stats.intervals import Interval, tango, wilson
-from evalharness.stats.mcnemar import DEFAULT_THRESHOLD, McNemarResult, mcnemar
+from evalharness.stats.mcnemar import DEFAULT_THRESHOLD, McNemarResult, mcnemar, smallest_p
 from evalharness.stats.multiplicity import holm
 
 POOLED = "pooled"  # the table of every paired trial (not a mean over tasks)
@@ -157,15 +165,30 @@ def pair_runs(base: Run, other: Run, allow_partial: bool = False, errors: str = 
     )
 
 
+INFERENCES = ("scenes", "population")
+QUESTIONS = {
+    "scenes": "these scenes: is the success rate on the benchmark's fixed scenes different?"
+    " (McNemar, conditional on the scenes)",
+    "population": "scene population: would it differ on new scenes from the same generator?"
+    " (cluster sign-flip test and cluster-robust t intervals over scenes)",
+}
+
+
 @dataclass(frozen=True)
 class TableResult:
-    """The paired comparison of one task (or the pooled "Average").
+    """The paired comparison of one task (or the pooled table of every trial).
 
     a, b, c, d: both succeed / only baseline / only other / both fail.
-    diff: success_other - success_baseline, with Tango's score interval.
-    mcnemar: the test (its `method` names what was used). p_holm: Holm-adjusted across the
-    tasks of this comparison (for the pooled row: equal to its raw p). clustered: tests on
-    per-episode discordance D_k (Obuchowski is `p_clustered`).
+    inference: which question the primary p value answers (QUESTIONS): "scenes" (McNemar on
+        the pairs, conditional on the scenes) or "population" (cluster sign-flip over scenes).
+    p_value, p_method: the primary, two-sided p and its test; p_holm: Holm-adjusted across
+        the tasks of the comparison (the pooled row keeps its raw p). min_p: the smallest p
+        the primary test could give with this design (population: 2 / 2^K for K scenes); when
+        it is >= alpha the test cannot reject whatever happens.
+    rate_base, rate_other, diff (other - baseline): Wilson and Tango score intervals for
+        "scenes", cluster-robust (CR1) t intervals over scenes for "population".
+    mcnemar and clustered (Obuchowski, Durkalski, sign-flip): every test, whatever the
+        inference; cluster_b, cluster_c: the per-scene discordant counts.
     """
 
     task: str
@@ -179,6 +202,13 @@ class TableResult:
     mcnemar: McNemarResult
     p_holm: float
     clustered: tuple[ClusteredResult, ...] = ()
+    inference: str = "scenes"
+    p_value: float = float("nan")
+    p_method: str = ""
+    min_p: float = 0.0
+    n_clusters: int = 0
+    cluster_b: tuple[int, ...] = field(default=(), repr=False)
+    cluster_c: tuple[int, ...] = field(default=(), repr=False)
 
     @property
     def n(self) -> int:
@@ -188,6 +218,9 @@ class TableResult:
     def p_clustered(self) -> float:
         return self.clustered[0].p_value if self.clustered else float("nan")
 
+    def clustered_p(self, method: str) -> float:
+        return next((r.p_value for r in self.clustered if r.method == method), float("nan"))
+
     def to_json(self) -> dict[str, Any]:
         return {
             "task": self.task,
@@ -196,17 +229,25 @@ class TableResult:
             "b": self.b,
             "c": self.c,
             "d": self.d,
+            "inference": self.inference,
+            "question": QUESTIONS[self.inference],
             "success_baseline": self.rate_base.estimate,
             "success_other": self.rate_other.estimate,
             "ci_baseline": [self.rate_base.low, self.rate_base.high],
             "ci_other": [self.rate_other.low, self.rate_other.high],
+            "ci_method": self.rate_base.method,
+            "ci_confidence": self.rate_base.confidence,
             "diff": self.diff.estimate,
             "diff_ci": [self.diff.low, self.diff.high],
             "diff_ci_method": self.diff.method,
-            "statistic": self.mcnemar.statistic,
-            "p_value": self.mcnemar.p_value,
-            "method": self.mcnemar.method,
+            "p_value": self.p_value,
+            "p_method": self.p_method,
             "p_holm": self.p_holm,
+            "min_attainable_p": self.min_p,
+            "scenes": self.n_clusters,
+            "statistic": self.mcnemar.statistic,
+            "p_mcnemar": self.mcnemar.p_value,
+            "method": self.mcnemar.method,
             "p_clustered": _nan_to_none(self.p_clustered),
             "clustered": {
                 r.method: {"statistic": r.statistic, "p_value": r.p_value, "clusters": r.n_clusters}
@@ -250,72 +291,95 @@ class Comparison:
 
 @dataclass(frozen=True)
 class TableOptions:
-    """How tables are tested: McNemar method and threshold, interval confidence, the seed of
-    the sign-flip test, and whether to run the clustered tests at all."""
+    """How tables are tested: the question (inference), McNemar method and threshold,
+    interval confidence, the seed of the sign-flip test."""
 
     method: str = "auto"
     threshold: int = DEFAULT_THRESHOLD
     confidence: float = 0.95
     seed: int = 0
     clustered: bool = True
+    inference: str = "scenes"
+
+
+def _interval(estimate_low_high: tuple[float, float, float], conf: float, how: str) -> Interval:
+    estimate, low, high = estimate_low_high
+    return Interval(estimate, low, high, conf, how)
 
 
 def _table(
     task: str, sb: np.ndarray, so: np.ndarray, clusters: np.ndarray, opts: TableOptions
 ) -> TableResult:
     """Test one paired table; `sb`, `so` are the success vectors (shape (n,)), `clusters` the
-    episode id of each pair."""
+    scene (task/episode) of each pair."""
+    if opts.inference not in INFERENCES:
+        raise EvalHarnessError(f"--inference must be one of {', '.join(INFERENCES)}")
     a, b = int(np.sum(sb & so)), int(np.sum(sb & ~so))
     c, d = int(np.sum(~sb & so)), int(np.sum(~sb & ~so))
     n = a + b + c + d
     test = mcnemar(b, c, opts.method, opts.threshold)
-    clustered: tuple[ClusteredResult, ...] = ()
-    if opts.clustered:
-        per = (
-            pd.DataFrame({"e": clusters, "b": sb & ~so, "c": ~sb & so})
-            .groupby("e", sort=True)
-            .agg(b=("b", "sum"), c=("c", "sum"), n=("b", "size"))
-        )
-        bk, ck, nk = per["b"].to_numpy(), per["c"].to_numpy(), per["n"].to_numpy()
-        clustered = (obuchowski(bk, ck), durkalski(bk, ck, nk), sign_flip(bk, ck, opts.seed))
-    diff = tango(a, c, b, d, opts.confidence)  # other - baseline = (c - b) / n
+    per = (
+        pd.DataFrame({"e": clusters, "b": sb & ~so, "c": ~sb & so, "yb": sb, "yo": so})
+        .groupby("e", sort=True)
+        .agg(b=("b", "sum"), c=("c", "sum"), n=("b", "size"), yb=("yb", "sum"), yo=("yo", "sum"))
+    )
+    bk, ck, nk = per["b"].to_numpy(), per["c"].to_numpy(), per["n"].to_numpy()
+    clustered = (obuchowski(bk, ck), durkalski(bk, ck, nk), sign_flip(bk, ck, opts.seed))
+    conf = opts.confidence
+    if opts.inference == "scenes":
+        rate_b, rate_o = wilson(a + b, n, conf), wilson(a + c, n, conf)
+        diff = tango(a, c, b, d, conf)  # other - baseline = (c - b) / n
+        p, how, low = test.p_value, test.method, smallest_p(b + c, opts.method, opts.threshold)
+    else:
+        yb, yo = per["yb"].to_numpy(), per["yo"].to_numpy()
+        rate_b = _interval(cluster_robust(yb, nk, conf), conf, "cluster-robust t")
+        rate_o = _interval(cluster_robust(yo, nk, conf), conf, "cluster-robust t")
+        diff = _interval(cluster_robust_difference(yb, yo, nk, conf), conf, "cluster-robust t")
+        p, how, low = clustered[2].p_value, "sign-flip", sign_flip_min_p(len(bk))
     return TableResult(
         task,
         a,
         b,
         c,
         d,
-        wilson(a + b, n, opts.confidence),
-        wilson(a + c, n, opts.confidence),
+        rate_b,
+        rate_o,
         diff,
         test,
-        test.p_value,
+        p,
         clustered,
+        opts.inference,
+        p,
+        how,
+        low,
+        len(bk),
+        tuple(int(x) for x in bk),
+        tuple(int(x) for x in ck),
     )
 
 
 def compare_pairing(
     pairing: Pairing, run: str = "other", opts: TableOptions | None = None
 ) -> Comparison:
-    """Per-task tables, Holm across tasks, and the pooled table of all trials (not a mean of
-    p values). Clusters are episodes: (task, episode)."""
+    """Per-task tables, Holm across tasks (on the primary p), and the pooled table of all
+    trials (not a mean of p values). Clusters are scenes: (task, episode)."""
     opts = opts or TableOptions()
     f = pairing.frame
+    cluster_ids = (f["task"].astype(str) + "/" + f["episode"].astype(str)).to_numpy()
     results = []
     for task in pairing.task_order:
-        sub = f[f["task"] == task]
+        rows = (f["task"] == task).to_numpy()
         results.append(
             _table(
                 task,
-                sub["success_base"].to_numpy(bool),
-                sub["success_other"].to_numpy(bool),
-                sub["episode"].to_numpy(),
+                f["success_base"].to_numpy(bool)[rows],
+                f["success_other"].to_numpy(bool)[rows],
+                cluster_ids[rows],
                 opts,
             )
         )
-    adjusted = holm([r.mcnemar.p_value for r in results])
+    adjusted = holm([r.p_value for r in results])
     results = [replace(r, p_holm=p) for r, p in zip(results, adjusted, strict=True)]
-    cluster_ids = (f["task"].astype(str) + "/" + f["episode"].astype(str)).to_numpy()
     pooled = _table(
         POOLED,
         f["success_base"].to_numpy(bool),
@@ -358,6 +422,7 @@ class CompareReport:
     others: tuple[Run, ...]
     stages: tuple[StageRow, ...] = ()
     alpha: float = 0.05
+    inference: str = "scenes"
 
 
 def stage_names(frame: pd.DataFrame) -> list[str]:
@@ -398,6 +463,7 @@ def compare_runs(
     threshold: int = DEFAULT_THRESHOLD,
     alpha: float = 0.05,
     labels: Sequence[str] = (),
+    inference: str = "scenes",
 ) -> CompareReport:
     """Compare each run in `others` with `baseline` (see `pair_runs`, `compare_pairing`), and
     build the stage table over the baseline's paired trials when stages exist. `labels` name
@@ -409,7 +475,7 @@ def compare_runs(
     comparisons = []
     for run in others:
         pairing = pair_runs(baseline, run, allow_partial, errors)
-        opts = TableOptions(method, threshold, confidence=1 - alpha)
+        opts = TableOptions(method, threshold, confidence=1 - alpha, inference=inference)
         comparisons.append(compare_pairing(pairing, run.label, opts))
     stages = []
     names = stage_names(baseline.trials)
@@ -419,7 +485,9 @@ def compare_runs(
             row = stage_rows(run.label, run.trials[run.trials["key"].isin(keys)], names)
             if row is not None:
                 stages.append(row)
-    return CompareReport(baseline, tuple(comparisons), tuple(others), tuple(stages), alpha)
+    return CompareReport(
+        baseline, tuple(comparisons), tuple(others), tuple(stages), alpha, inference
+    )
 
 
 def report_warnings(report: CompareReport) -> list[str]:

@@ -1,24 +1,42 @@
-"""The CI gate: a pass/fail decision on a paired comparison."""
+"""The CI gate: a pass/fail decision on a paired comparison.
+
+Checks, each with its own verdict, reason and JUnit test case:
+
+* ``infrastructure``: trials that ended in error or timeout, counted per side. They are an
+  infrastructure problem (rerun them with ``--retry-errors``), not evidence about the policy:
+  the gate excludes their pairs from the regression check by default (``--errors exclude``)
+  and fails this check when a side's error rate exceeds ``max_error_rate``.
+* the pooled regression (or improvement) check, on the question of the report's inference:
+  "scenes" tests the benchmark's fixed scenes (McNemar), "population" new scenes (cluster
+  sign-flip). ``alternative="one-sided"`` (the default) tests the required direction at level
+  alpha; "two-sided" is the paper's rule (two-sided p < alpha and the sign), whose level for one
+  direction is alpha / 2.
+* with ``per_task``, every task; the Holm family is the pooled check plus the tasks.
+"""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
-from evalharness.compare import Comparison, TableResult
-from evalharness.stats.mcnemar import DEFAULT_THRESHOLD, mcnemar, min_discordant, smallest_p
-
-
-def smallest_method(n: int, method: str, threshold: int) -> str:
-    """The McNemar variant `method` resolves to with n discordant pairs ('exact', 'yates'...)."""
-    return mcnemar(n, 0, method, threshold).method
-
+from evalharness.compare import QUESTIONS, Comparison, TableResult
+from evalharness.errors import EvalHarnessError
+from evalharness.stats.clustered import sign_flip, sign_flip_min_p
+from evalharness.stats.mcnemar import (
+    DEFAULT_THRESHOLD,
+    mcnemar,
+    mcnemar_one_sided,
+    min_discordant,
+    smallest_p,
+)
+from evalharness.stats.multiplicity import holm
 
 REQUIREMENTS = ("no-regression", "improvement")
+ALTERNATIVES = ("one-sided", "two-sided")
 
 
 @dataclass(frozen=True)
 class Check:
-    """One checked table: its name, verdict and the reason in words."""
+    """One check: its name, verdict and the reason in words."""
 
     name: str
     passed: bool
@@ -27,8 +45,8 @@ class Check:
 
 @dataclass(frozen=True)
 class GateDecision:
-    """The verdict, the checked tables, and warnings the reader must not miss (incomplete
-    runs, dropped or excluded trials, a test that could not have rejected)."""
+    """The verdict, the checks, and warnings the reader must not miss (incomplete runs,
+    dropped or excluded trials, a test that could not have rejected)."""
 
     passed: bool
     require: str
@@ -40,7 +58,27 @@ class GateDecision:
     def summary(self) -> str:
         verdict = "PASS" if self.passed else "FAIL"
         failed = [c for c in self.checks if not c.passed]
-        return f"{verdict}: " + (failed[0].reason if failed else self.checks[0].reason)
+        main = next(c for c in self.checks if c.name == "pooled")
+        return f"{verdict}: " + (failed[0].reason if failed else main.reason)
+
+
+def _p(t: TableResult, require: str, alternative: str, threshold: int) -> tuple[float, str]:
+    """The p value of the gate's question for table t, and how it was computed."""
+    if alternative == "two-sided":
+        return t.p_value, f"{t.p_method}, two-sided"
+    side = "greater" if require == "no-regression" else "less"  # b > c: the baseline better
+    if t.inference == "population":
+        flip = sign_flip(t.cluster_b, t.cluster_c, alternative=side)
+        return flip.p_value, "sign-flip, one-sided"
+    test = mcnemar_one_sided(t.b, t.c, side, t.mcnemar.requested, threshold)
+    return test.p_value, f"{test.method}, one-sided"
+
+
+def _min_p(t: TableResult, alternative: str, threshold: int) -> float:
+    sides = "two-sided" if alternative == "two-sided" else "greater"
+    if t.inference == "population":
+        return sign_flip_min_p(t.n_clusters, sides)
+    return smallest_p(t.b + t.c, t.mcnemar.requested, threshold, sides)
 
 
 def underpowered(
@@ -48,20 +86,29 @@ def underpowered(
     alpha: float,
     require: str = "no-regression",
     threshold: int = DEFAULT_THRESHOLD,
+    alternative: str = "one-sided",
 ) -> str | None:
     """Why the table's test could not reject at `alpha` whatever the outcome (even its most
-    extreme split b = n, c = 0 under the same method and threshold), or None."""
-    n = t.b + t.c
-    low = smallest_p(n, t.mcnemar.requested, threshold)
+    extreme result under the same method, threshold and sidedness), or None."""
+    low = _min_p(t, alternative, threshold)
     if low < alpha:
         return None
-    need = min_discordant(alpha, t.mcnemar.requested, threshold)
-    used = smallest_method(n, t.mcnemar.requested, threshold)
     what = (
         "regression could have been detected"
         if require == "no-regression"
-        else ("improvement could have been shown")
+        else "improvement could have been shown"
     )
+    if t.inference == "population":
+        need = next(k for k in range(1, 64) if _min_flip(k, alternative) < alpha)
+        return (
+            f"UNDERPOWERED: {t.task} has {t.n_clusters} scenes; the sign-flip test's smallest p"
+            f" with {t.n_clusters} is {low:.4g} >= alpha={alpha}, so no {what} about new scenes"
+            f" (at least {need} scenes are needed)"
+        )
+    n = t.b + t.c
+    sides = "two-sided" if alternative == "two-sided" else "greater"
+    need = min_discordant(alpha, t.mcnemar.requested, threshold, alternative=sides)
+    used = mcnemar(n, 0, t.mcnemar.requested, threshold).method
     why = (
         "no discordant pairs (p = 1 by definition)"
         if n == 0
@@ -74,27 +121,53 @@ def underpowered(
     )
 
 
-def _describe(t: TableResult, p: float, p_label: str) -> str:
+def _min_flip(k: int, alternative: str) -> float:
+    return sign_flip_min_p(k, "two-sided" if alternative == "two-sided" else "greater")
+
+
+def _describe(t: TableResult, p: float, p_label: str, how: str) -> str:
     return (
         f"{t.task}: baseline {100 * t.rate_base.estimate:.1f}% -> candidate "
         f"{100 * t.rate_other.estimate:.1f}% (diff {100 * t.diff.estimate:+.1f} pts, "
-        f"b={t.b} c={t.c}, {p_label}={p:.4g}, {t.mcnemar.method})"
+        f"b={t.b} c={t.c}, {p_label}={p:.4g}, {how})"
     )
 
 
-def _check(t: TableResult, require: str, alpha: float, use_holm: bool) -> Check:
-    p = t.p_holm if use_holm else t.mcnemar.p_value
-    label = "p_holm" if use_holm else "p"
+def _check(t: TableResult, require: str, alpha: float, p: float, p_label: str, how: str) -> Check:
     worse, better = t.c < t.b, t.c > t.b
     significant = p < alpha
-    text = _describe(t, p, label)
-    if require == "no-regression" or use_holm:
+    text = _describe(t, p, p_label, how)
+    name = t.task
+    if require == "no-regression":
         if significant and worse:
-            return Check(t.task, False, f"significant regression at alpha={alpha}: {text}")
-        return Check(t.task, True, f"no significant regression at alpha={alpha}: {text}")
+            return Check(name, False, f"significant regression at alpha={alpha}: {text}")
+        return Check(name, True, f"no significant regression at alpha={alpha}: {text}")
     if significant and better:
-        return Check(t.task, True, f"significant improvement at alpha={alpha}: {text}")
-    return Check(t.task, False, f"improvement not shown at alpha={alpha}: {text}")
+        return Check(name, True, f"significant improvement at alpha={alpha}: {text}")
+    return Check(name, False, f"improvement not shown at alpha={alpha}: {text}")
+
+
+def _infrastructure(comparison: Comparison, max_error_rate: float) -> Check:
+    pairing = comparison.pairing
+    total = len(pairing.frame) + pairing.excluded
+    sides = {"baseline": pairing.errors_base, "candidate": pairing.errors_other}
+    rates = {k: (v / total if total else 0.0) for k, v in sides.items()}
+    counts = ", ".join(f"{v} in the {k} ({100 * rates[k]:.1f}%)" for k, v in sides.items())
+    treated = (
+        f"their {pairing.excluded} pairs are excluded from the regression check"
+        if pairing.excluded
+        else "counted as failures in the regression check (--errors fail)"
+        if any(sides.values())
+        else "none to exclude"
+    )
+    ok = all(r <= max_error_rate for r in rates.values())
+    verdict = "ok" if ok else f"more than --max-error-rate {max_error_rate:g}"
+    advice = "" if ok else "; rerun the failed trials with --retry-errors"
+    return Check(
+        "infrastructure",
+        ok,
+        f"infrastructure {verdict}: error/timeout trials {counts}; {treated}{advice}",
+    )
 
 
 def decide(
@@ -106,26 +179,38 @@ def decide(
     fail_underpowered: bool = False,
     notes: tuple[str, ...] = (),
     threshold: int = DEFAULT_THRESHOLD,
+    alternative: str = "one-sided",
+    max_error_rate: float = 0.0,
 ) -> GateDecision:
-    """Decide on the pooled table (two-sided McNemar; the direction is the sign of c - b).
-
-    no-regression fails when the candidate is significantly worse; improvement fails unless it
-    is significantly better. With per_task, each task is also checked for a significant
-    regression using Holm-adjusted p values (the family being the tasks); a task that
-    --errors exclude emptied cannot be checked (EvalHarnessError). A pooled table whose test
-    could not reject whatever the outcome is reported as UNDERPOWERED (a warning); it fails the
-    gate with fail_underpowered, and so do fewer than min_discordant_pairs discordant pairs.
-    `notes` are carried into the decision's warnings."""
-    from evalharness.errors import EvalHarnessError
-
+    """Decide (see the module doc). A pooled table whose test could not reject whatever the
+    outcome is reported as UNDERPOWERED (a warning); it fails the gate with fail_underpowered,
+    and so do fewer than min_discordant_pairs discordant pairs. A task that --errors exclude
+    emptied cannot be checked per task (EvalHarnessError). `notes` join the warnings."""
     if require not in REQUIREMENTS:
         raise ValueError(f"require must be one of {REQUIREMENTS}, got {require!r}")
+    if alternative not in ALTERNATIVES:
+        raise ValueError(f"alternative must be one of {ALTERNATIVES}, got {alternative!r}")
     if not 0 < alpha < 1:
         raise ValueError(f"alpha must be in (0, 1), got {alpha}")
     pooled = comparison.pooled
-    checks = [_check(pooled, require, alpha, use_holm=False)]
-    warnings = list(notes)
-    weak = underpowered(pooled, alpha, require, threshold)
+    tables = [pooled]
+    if per_task:
+        vanished = comparison.pairing.vanished
+        if vanished:
+            raise EvalHarnessError(
+                "cannot decide --per-task: "
+                + ", ".join(f"task {t} has no pairs left ({k} excluded)" for t, k in vanished)
+                + " after --errors exclude"
+            )
+        tables += list(comparison.tasks)
+    raw = [_p(t, require, alternative, threshold) for t in tables]
+    family = holm([p for p, _ in raw]) if per_task else [raw[0][0]]
+    checks = [_infrastructure(comparison, max_error_rate)]
+    for t, (_, how), adjusted in zip(tables, raw, family, strict=False):
+        label = "p_holm" if per_task else "p"
+        checks.append(_check(t, require, alpha, adjusted, label, how))
+    warnings = [f"the p values answer {QUESTIONS[pooled.inference]}", *notes]
+    weak = underpowered(pooled, alpha, require, threshold, alternative)
     if weak is not None:
         warnings.append(weak)
         if fail_underpowered:
@@ -141,17 +226,11 @@ def decide(
             )
         )
     if per_task:
-        vanished = comparison.pairing.vanished
-        if vanished:
-            raise EvalHarnessError(
-                "cannot decide --per-task: "
-                + ", ".join(f"task {t} has no pairs left ({k} excluded)" for t, k in vanished)
-                + " after --errors exclude"
-            )
-        checks += [_check(t, require, alpha, use_holm=True) for t in comparison.tasks]
         warnings += [
             f"per task: {w}"
-            for w in (underpowered(t, alpha, require, threshold) for t in comparison.tasks)
+            for w in (
+                underpowered(t, alpha, require, threshold, alternative) for t in comparison.tasks
+            )
             if w is not None
         ]
     passed = all(c.passed for c in checks)
@@ -159,7 +238,7 @@ def decide(
 
 
 def junit_xml(decision: GateDecision, suite_name: str = "evalharness.gate") -> str:
-    """A JUnit XML report: one test case per checked table."""
+    """A JUnit XML report: one test case per check, the warnings as properties and stderr."""
     from xml.sax.saxutils import escape, quoteattr
 
     failures = sum(not c.passed for c in decision.checks)

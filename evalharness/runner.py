@@ -61,7 +61,7 @@ class RunConfig:
     command: str = ""
     policy_service: bool = False  # build the policy once, in a policy process (see service/)
     max_batch: int = 16
-    max_wait_ms: float = 2.0
+    max_wait_ms: float = 0.0
 
 
 __all__ = ["RunFailed", "RunInterrupted"]  # raised by execute(); defined in errors.py

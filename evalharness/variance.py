@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pandas as pd
 
 from evalharness.errors import EvalHarnessError
 from evalharness.outputs import ensure_dir
@@ -26,13 +27,20 @@ from evalharness.runner import RunConfig, check_usable, execute, prepare
 class VarianceRow:
     """Success rates of R repeats at one trials-per-episode count.
 
-    std uses ddof=1 (sample standard deviation over repeats); binomial_std is
-    sqrt(p (1 - p) / N) at the mean rate p with N trials per evaluation, the spread expected if
-    trials were independent."""
+    std uses ddof=1 (sample standard deviation over repeats), with a chi-square interval
+    (`std_interval`; with few repeats it is wide). Two references for it:
+    binomial_std, sqrt(p (1 - p) / N) at the mean rate p with N trials per evaluation: the
+    spread if every trial were a fresh draw from the pooled rate; and conditional_std,
+    sqrt(sum_i T p_i (1 - p_i)) / N over the scenes' own rates p_i (T trials of scene i per
+    evaluation), the spread expected from independent trials *on these fixed scenes*. It is
+    below the binomial one whenever scenes differ, so "below binomial" alone shows nothing.
+    scene_rates: (successes, trials) per scene over all repeats, which estimate p_i
+    (unbiased: p(1 - p) m / (m - 1) for m trials of the scene)."""
 
     trials_per_episode: int
     n_trials: int
     rates: tuple[float, ...]
+    scene_counts: tuple[tuple[int, int], ...] = ()
 
     @property
     def mean(self) -> float:
@@ -46,6 +54,30 @@ class VarianceRow:
     def binomial_std(self) -> float:
         p = self.mean
         return math.sqrt(p * (1 - p) / self.n_trials)
+
+    @property
+    def conditional_std(self) -> float:
+        if not self.scene_counts:
+            return float("nan")
+        per_eval = self.n_trials / len(self.scene_counts)  # T trials of each scene
+        total = 0.0
+        for k, m in self.scene_counts:
+            p = k / m
+            total += per_eval * p * (1 - p) * (m / (m - 1) if m > 1 else 1.0)
+        return math.sqrt(total) / self.n_trials
+
+    def std_interval(self, confidence: float = 0.95) -> tuple[float, float]:
+        """Chi-square interval for the standard deviation over repeats (normal rates)."""
+        from scipy import stats
+
+        r = len(self.rates)
+        if r < 2:
+            return float("nan"), float("nan")
+        s, q = self.std, (1 - confidence) / 2
+        return (
+            s * math.sqrt((r - 1) / stats.chi2.ppf(1 - q, r - 1)),
+            s * math.sqrt((r - 1) / stats.chi2.ppf(q, r - 1)),
+        )
 
 
 def run_file(out_dir: Path, trials_per_episode: int, repeat: int) -> Path:
@@ -69,6 +101,7 @@ def run_variance(
     for n in trials_per_episode:
         scenario = base.scenario.narrow(trials=n)
         rates = []
+        frames = []
         for r in range(repeats):
             out = run_file(out_dir, n, r)
             cfg = replace(
@@ -84,7 +117,10 @@ def run_variance(
             run = read_run(out)
             check_usable(run.records, out)
             rates.append(float(run.trials["success"].mean()))
-        rows.append(VarianceRow(n, scenario.n_trials, tuple(rates)))
+            frames.append(run.trials)
+        scenes = pd.concat(frames).groupby(["task", "episode"], sort=True)["success"]
+        counts = tuple((int(k), int(m)) for k, m in zip(scenes.sum(), scenes.size(), strict=True))
+        rows.append(VarianceRow(n, scenario.n_trials, tuple(rates), counts))
     return rows
 
 
@@ -102,6 +138,8 @@ def variance_json(rows: Sequence[VarianceRow], fixed_noise: bool) -> dict[str, A
                 "min": min(r.rates),
                 "max": max(r.rates),
                 "binomial_std": r.binomial_std,
+                "conditional_std": r.conditional_std,
+                "std_ci95": list(r.std_interval()),
             }
             for r in rows
         ],

@@ -28,9 +28,11 @@ def test_agrees_with_statsmodels_except_documented_edges():
         if b + c == 0:  # statsmodels: p = 0 or nan with the correction; we follow R (p = 1)
             assert ours_exact == 1 and ours_yates.p_value == 1
             continue
-        assert ours_exact == pytest.approx(
-            sm_mcnemar(table, exact=True).pvalue, rel=1e-9, abs=1e-300
-        )
+        sm_exact = sm_mcnemar(table, exact=True).pvalue
+        if sm_exact == 0.0:  # statsmodels' binom.cdf underflows in the far tail; we do not
+            assert ours_exact < 1e-250  # (0 only below the smallest double, 5e-324)
+        else:
+            assert ours_exact == pytest.approx(sm_exact, rel=1e-9, abs=1e-300)
         if b == c:  # statsmodels uses (|b-c|-1)^2 = 1 here; R (and we) clamp at 0 -> p = 1
             assert ours_yates.statistic == 0 and ours_yates.p_value == 1
             continue

@@ -36,6 +36,7 @@ def compare(
     threshold: int,
     errors: str,
     allow_partial: bool,
+    inference: str,
     labels: tuple[str, ...],
     fmt: str,
     output: Path | None,
@@ -54,7 +55,15 @@ def compare(
 
     base = read_run(baseline)
     report = compare_runs(
-        base, [read_run(p) for p in others], allow_partial, errors, method, threshold, alpha, labels
+        base,
+        [read_run(p) for p in others],
+        allow_partial,
+        errors,
+        method,
+        threshold,
+        alpha,
+        labels,
+        inference,
     )
     text = render_report(report, fmt)
     if output is not None:

@@ -8,7 +8,7 @@ from pathlib import Path
 import click
 
 from evalharness.cli import exit_codes
-from evalharness.cli.options import pairing_options
+from evalharness.cli.options import FiniteFloatRange, gate_pairing_options
 
 
 @click.command(epilog=exit_codes(0, 1, 2))
@@ -27,7 +27,23 @@ from evalharness.cli.options import pairing_options
     default=None,
     help="The candidate run file (same as the second argument).",
 )
-@pairing_options
+@gate_pairing_options
+@click.option(
+    "--alternative",
+    type=click.Choice(["one-sided", "two-sided"]),
+    default="one-sided",
+    show_default=True,
+    help="one-sided: test the required direction at level --alpha. two-sided: the paper's"
+    " rule (two-sided p < alpha, then the sign), level alpha/2 for one direction.",
+)
+@click.option(
+    "--max-error-rate",
+    type=FiniteFloatRange(0, 1),
+    default=0.0,
+    show_default=True,
+    help="The infrastructure check fails when a side has more error/timeout trials than this"
+    " fraction (they are never counted as a regression unless --errors fail).",
+)
 @click.option(
     "--require",
     type=click.Choice(["no-regression", "improvement"]),
@@ -69,17 +85,22 @@ def gate(
     threshold: int,
     errors: str,
     allow_partial: bool,
+    inference: str,
     labels: tuple[str, ...],
+    alternative: str,
+    max_error_rate: float,
     require: str,
     per_task: bool,
     min_discordant: int,
     fail_underpowered: bool,
     junit: Path | None,
 ) -> int:
-    """Pass or fail a CANDIDATE run against a BASELINE run on paired trials (two-sided McNemar
-    on the pooled table). Exit 0 pass, 1 fail, 2 bad input. Warns when runs are incomplete,
-    trials were dropped, or the test could not have rejected. Appends a Markdown summary to
-    $GITHUB_STEP_SUMMARY when it is set."""
+    """Pass or fail a CANDIDATE run against a BASELINE run on paired trials: an
+    infrastructure check (error/timeout trials), the pooled regression check (one-sided McNemar
+    on these scenes by default; see --inference, --alternative) and, with --per-task, each task
+    (Holm over the pooled check and the tasks). Exit 0 pass, 1 fail, 2 bad input. Warns when
+    runs are incomplete, trials were dropped, or the test could not have rejected. Appends a
+    Markdown summary to $GITHUB_STEP_SUMMARY when it is set."""
     from evalharness.compare import compare_runs, report_warnings
     from evalharness.errors import EvalHarnessError
     from evalharness.gate import decide, junit_xml
@@ -93,7 +114,9 @@ def gate(
             "gate takes two run files: BASELINE CANDIDATE (or --baseline A --candidate B)"
         )
     base, cand = read_run(given[0]), read_run(given[1])
-    report = compare_runs(base, [cand], allow_partial, errors, method, threshold, alpha, labels)
+    report = compare_runs(
+        base, [cand], allow_partial, errors, method, threshold, alpha, labels, inference
+    )
     decision = decide(
         report.comparisons[0],
         alpha,
@@ -103,6 +126,8 @@ def gate(
         fail_underpowered,
         tuple(report_warnings(report)),
         threshold,
+        alternative,
+        max_error_rate,
     )
     verdict = "passed" if decision.passed else "FAILED"
     # Files first: a report that cannot be written is exit 2, never a verdict without it.
@@ -115,7 +140,7 @@ def gate(
         text += ("\n" if decision.warnings else "") + render_markdown(report)
         write_text(Path(summary_path), text, append=True, what="$GITHUB_STEP_SUMMARY")
     click.echo(decision.summary)
-    for check in decision.checks[1:]:
+    for check in decision.checks:
         click.echo(f"  {'ok  ' if check.passed else 'FAIL'} {check.reason}")
     for warning in decision.warnings:
         click.echo(f"WARNING: {warning}")

@@ -134,53 +134,68 @@ service_options = _stack(
         click.option(
             "--max-wait-ms",
             type=FiniteFloatRange(min=0),
-            default=2.0,
+            default=0.0,
             show_default=True,
             help="With --policy-service: how long a batch waits for more requests.",
         ),
     ]
 )
 
-pairing_options = _stack(
-    [
-        click.option("--alpha", type=PROBABILITY, default=0.05, show_default=True),
-        click.option(
-            "--method",
-            type=click.Choice(METHODS),
-            default="auto",
-            show_default=True,
-            help="McNemar variant; auto = exact below --threshold discordant pairs, "
-            "Yates chi-square from it on.",
-        ),
-        click.option(
-            "--threshold",
-            type=click.IntRange(min=1),
-            default=25,
-            show_default=True,
-            help="Discordant pairs from which auto switches to Yates.",
-        ),
-        click.option(
-            "--errors",
-            type=click.Choice(["fail", "exclude"]),
-            default="fail",
-            show_default=True,
-            help="Trials with status error/timeout: count as failures, or drop the pair.",
-        ),
-        click.option(
-            "--allow-partial",
-            is_flag=True,
-            help="Pair only the trial keys both runs have (reports how many dropped).",
-        ),
-        click.option(
-            "--label",
-            "labels",
-            multiple=True,
-            metavar="NAME",
-            help="Name of a run in the output, in argument order (baseline first; repeatable;"
-            " default: the file name, with its directory when names collide).",
-        ),
-    ]
-)
+
+def _pairing(errors_default: str) -> Decorator:
+    return _stack(
+        [
+            click.option("--alpha", type=PROBABILITY, default=0.05, show_default=True),
+            click.option(
+                "--method",
+                type=click.Choice(METHODS),
+                default="auto",
+                show_default=True,
+                help="McNemar variant; auto = exact below --threshold discordant pairs, "
+                "Yates chi-square from it on.",
+            ),
+            click.option(
+                "--threshold",
+                type=click.IntRange(min=1),
+                default=25,
+                show_default=True,
+                help="Discordant pairs from which auto switches to Yates.",
+            ),
+            click.option(
+                "--errors",
+                type=click.Choice(["fail", "exclude"]),
+                default=errors_default,
+                show_default=True,
+                help="Trials with status error/timeout: count as failures, or drop the pair.",
+            ),
+            click.option(
+                "--allow-partial",
+                is_flag=True,
+                help="Pair only the trial keys both runs have (reports how many dropped).",
+            ),
+            click.option(
+                "--inference",
+                type=click.Choice(["scenes", "population"]),
+                default="scenes",
+                show_default=True,
+                help="The question p answers. scenes: is B different from A on these benchmark"
+                " scenes (McNemar). population: would it differ on new scenes from the same"
+                " generator (cluster sign-flip, cluster-robust intervals; needs many scenes).",
+            ),
+            click.option(
+                "--label",
+                "labels",
+                multiple=True,
+                metavar="NAME",
+                help="Name of a run in the output, in argument order (baseline first; repeatable;"
+                " default: the file name, with its directory when names collide).",
+            ),
+        ]
+    )
+
+
+pairing_options = _pairing("fail")  # compare: errors count as failures unless told otherwise
+gate_pairing_options = _pairing("exclude")  # gate: errors are its infrastructure check's
 
 
 def split_tasks(value: str | None, required: bool = False) -> list[str] | None:

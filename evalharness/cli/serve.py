@@ -47,7 +47,7 @@ def _is_loopback(host: str) -> bool:
 @click.option(
     "--max-wait-ms",
     type=FiniteFloatRange(min=0),
-    default=2.0,
+    default=0.0,
     show_default=True,
     help="How long a batch waits for more requests (it stops early when every open trial"
     " is waiting).",

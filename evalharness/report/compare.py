@@ -53,26 +53,44 @@ def _notes(c: Comparison) -> list[str]:
     return notes
 
 
-_HEADERS = [
-    "task",
-    "n",
-    "baseline %",
-    "other %",
-    "a",
-    "b",
-    "c",
-    "d",
-    "diff pts [95% CI]",
-    "p",
-    "method",
-    "p_holm",
-    "p_obu",
-    "p_flip",
-]
+def _headers(report: CompareReport) -> list[str]:
+    conf = f"{100 * (1 - report.alpha):g}%"
+    scenes = report.inference == "scenes"
+    rate = f"[{conf} {'Wilson' if scenes else 'CR-t'}]"
+    return [
+        "task",
+        "n",
+        f"baseline % {rate}",
+        f"other % {rate}",
+        "a",
+        "b",
+        "c",
+        "d",
+        f"diff pts [{conf} {'Tango' if scenes else 'CR-t'}]",
+        "p (these scenes)" if scenes else "p (population)",
+        "test",
+        "p_holm",
+        "p_mcnemar" if not scenes else "p_obu",
+        "p_flip" if scenes else "scenes",
+    ]
 
 
-def _row(t: TableResult, star: float) -> list[str]:
-    mark = "*" if t.mcnemar.p_value < star else ""
+def _reachable(t: TableResult, alpha: float) -> bool:
+    return t.min_p < alpha
+
+
+def _primary(t: TableResult, alpha: float) -> str:
+    """The primary p, or why there is none: a test that cannot reach alpha prints no p."""
+    if not _reachable(t, alpha):
+        return f"n/a ({t.n_clusters} scenes)" if t.inference == "population" else _p(t.p_value)
+    return _p(t.p_value)
+
+
+def _row(t: TableResult, alpha: float, pooled: bool = False) -> list[str]:
+    # the star follows the decision the report supports: Holm across tasks, the raw p pooled
+    decided = t.p_value if pooled else t.p_holm
+    mark = "*" if _reachable(t, alpha) and decided < alpha else ""
+    scenes = t.inference == "scenes"
     return [
         t.task,
         str(t.n),
@@ -83,12 +101,43 @@ def _row(t: TableResult, star: float) -> list[str]:
         str(t.c),
         str(t.d),
         f"{100 * t.diff.estimate:+.1f} {_ci(t.diff.low, t.diff.high)}",
-        _p(t.mcnemar.p_value) + mark,
-        t.mcnemar.method,
-        _p(t.p_holm),
-        _p(t.p_clustered),
-        _p(next((r.p_value for r in t.clustered if r.method == "sign-flip"), float("nan"))),
+        _primary(t, alpha) + mark,
+        t.p_method,
+        _p(t.p_holm) if _reachable(t, alpha) else "-",
+        _p(t.p_clustered) if scenes else _p(t.mcnemar.p_value),
+        _p(t.clustered_p("sign-flip")) if scenes else str(t.n_clusters),
     ]
+
+
+def _rows(report: CompareReport, c: Comparison) -> list[list[str]]:
+    return [*(_row(t, report.alpha) for t in c.tasks), _row(c.pooled, report.alpha, True)]
+
+
+def footnote(report: CompareReport) -> str:
+    """What the table's columns are, and which question its p answers."""
+    from evalharness.compare import QUESTIONS
+
+    a = report.alpha
+    common = (
+        f" a: both succeed, b: only baseline, c: only other, d: both fail. * = significant at"
+        f" alpha={a} after Holm across tasks (the pooled row: its own p). diff: other -"
+        " baseline."
+    )
+    if report.inference == "scenes":
+        return (
+            f"p answers {QUESTIONS['scenes']}" + common + " Rates: Wilson intervals; diff:"
+            " Tango's score interval, which inverts the uncorrected score test, not the exact or"
+            " Yates p printed (the two can disagree near alpha). Other tests on scenes (not for"
+            " this question): p_obu Obuchowski (chi-square; conservative with few scenes),"
+            " p_flip cluster sign-flip permutation."
+        )
+    need = next(k for k in range(1, 64) if 2.0 / 2**k < a)
+    return (
+        f"p answers {QUESTIONS['population']}" + common + " Intervals: cluster-robust (CR1) t"
+        f" intervals over scenes. A sign-flip p needs at least {need} scenes to reach alpha={a}"
+        " (its smallest value is 2 / 2^K); with fewer it is shown as n/a. p_mcnemar: the"
+        " conditional test of these scenes, for reference."
+    )
 
 
 def _stage_table(rows: Sequence[StageRow]) -> tuple[list[str], list[list[str]]]:
@@ -129,15 +178,9 @@ def render_text(report: CompareReport) -> str:
     out = [f"baseline: {_describe_run(report.baseline)}"]
     for run, c in zip(report.others, report.comparisons, strict=True):
         out += ["", f"other:    {_describe_run(run)}", *(f"  {n}" for n in _notes(c)), ""]
-        rows = [_row(t, report.alpha) for t in [*c.tasks, c.pooled]]
-        out.append(render(_HEADERS, rows, align="lrrrrrrrrrlrrr"))
+        out.append(render(_headers(report), _rows(report, c), align="lrrrrrrrrrlrrr"))
     out.append("")
-    out.append(
-        f"* p < {report.alpha}. a: both succeed, b: only baseline, c: only other, d: both "
-        "fail. p: McNemar (method per row); p_holm: Holm across tasks; clustered tests over"
-        " episodes: p_obu Obuchowski (chi-square; optimistic with few episodes), p_flip"
-        " cluster sign-flip permutation. diff: other - baseline, Tango interval."
-    )
+    out.append(footnote(report))
     if report.stages:
         headers, body = _stage_table(report.stages)
         out += [
@@ -154,7 +197,8 @@ def render_markdown(report: CompareReport) -> str:
     out = [f"**Baseline:** {_describe_run(report.baseline)}"]
     for run, c in zip(report.others, report.comparisons, strict=True):
         out += ["", f"### {_describe_run(run)}", "", *(f"- {n}" for n in _notes(c)), ""]
-        out.append(md_table(_HEADERS, [_row(t, report.alpha) for t in [*c.tasks, c.pooled]]))
+        out.append(md_table(_headers(report), _rows(report, c)))
+    out += ["", footnote(report)]
     if report.stages:
         headers, body = _stage_table(report.stages)
         out += [
@@ -195,7 +239,8 @@ def render_html(report: CompareReport) -> str:
             + "".join(f"<li>{escape(n)}</li>" for n in _notes(c))
             + "</ul>"
         )
-        parts.append(_html_table(_HEADERS, [_row(t, report.alpha) for t in [*c.tasks, c.pooled]]))
+        parts.append(_html_table(_headers(report), _rows(report, c)))
+    parts.append(f"<p>{escape(footnote(report))}</p>")
     if report.stages:
         headers, body = _stage_table(report.stages)
         parts.append("<p><b>Stages</b></p>")
@@ -218,23 +263,27 @@ def _latex_escape(text: str) -> str:
 
 
 def render_latex(report: CompareReport) -> str:
-    """Runs as rows, tasks (+ the pooled rate) as columns, success rates in %; per column the best
-    value in bold and the second best underlined; McNemar p values against the baseline in
-    small type under each non-baseline value."""
+    """A booktabs table in a `table` float: runs as rows, tasks (+ the pooled rate) as columns,
+    success rates in % with their interval; per column the best value in bold and the second
+    best underlined; under each non-baseline value its primary p and Holm p against the
+    baseline. The caption says which question the p values answer and which intervals."""
+    from evalharness.compare import QUESTIONS
+
     tasks = [t.task for t in report.comparisons[0].tasks] + ["Pooled"] if report.comparisons else []
     runs = [report.baseline, *report.others]
-    rates: list[list[float]] = []
-    pvals: list[list[float | None]] = []
+    tables: list[list[TableResult]] = []
     for i, _ in enumerate(runs):
-        if i == 0:
-            c0 = report.comparisons[0]
-            rates.append([t.rate_base.estimate for t in [*c0.tasks, c0.pooled]])
-            pvals.append([None] * len(tasks))
-        else:
-            c = report.comparisons[i - 1]
-            rates.append([t.rate_other.estimate for t in [*c.tasks, c.pooled]])
-            pvals.append([t.mcnemar.p_value for t in [*c.tasks, c.pooled]])
+        c = report.comparisons[max(0, i - 1)]
+        tables.append([*c.tasks, c.pooled])
+    rates = [
+        [t.rate_base.estimate if i == 0 else t.rate_other.estimate for t in row]
+        for i, row in enumerate(tables)
+    ]
+    conf = f"{100 * (1 - report.alpha):g}"
+    how = "Wilson" if report.inference == "scenes" else "cluster-robust t"
     lines = [
+        r"\begin{table}",
+        r"\centering",
         r"\begin{tabular}{l" + "c" * len(tasks) + "}",
         r"\toprule",
         "Model & " + " & ".join(_latex_escape(t) for t in tasks) + r" \\",
@@ -242,69 +291,108 @@ def render_latex(report: CompareReport) -> str:
     ]
     for i, run in enumerate(runs):
         cells = []
-        for j in range(len(tasks)):
+        for j, t in enumerate(tables[i]):
             column = sorted({round(r[j], 10) for r in rates}, reverse=True)
             value = f"{100 * rates[i][j]:.1f}"
             if round(rates[i][j], 10) == column[0]:
                 value = rf"\textbf{{{value}}}"
             elif len(column) > 1 and round(rates[i][j], 10) == column[1]:
                 value = rf"\underline{{{value}}}"
-            p = pvals[i][j]
-            if p is not None:
-                value += rf" {{\scriptsize ($p$={_p(p)})}}"
+            ci = t.rate_base if i == 0 else t.rate_other
+            value += rf" {{\scriptsize [{100 * ci.low:.1f}, {100 * ci.high:.1f}]}}"
+            if i > 0:
+                holm = "" if j == len(tasks) - 1 else rf", $p_{{Holm}}$={_p(t.p_holm)}"
+                value += rf" {{\scriptsize ($p$={_primary(t, report.alpha)}{holm})}}"
             cells.append(value)
         lines.append(_latex_escape(run.label) + " & " + " & ".join(cells) + r" \\")
-    lines += [r"\bottomrule", r"\end{tabular}", ""]
+    caption = (
+        f"Success rate (%) with {conf}% {how} intervals. $p$ against"
+        f" {_latex_escape(report.baseline.label)} answers {QUESTIONS[report.inference]}"
+    )
+    lines += [
+        r"\bottomrule",
+        r"\end{tabular}",
+        rf"\caption{{{_latex_escape(caption)}}}",
+        r"\end{table}",
+        "",
+    ]
     return "\n".join(lines)
 
 
 def render_csv(report: CompareReport) -> str:
+    """One row per (run, task): counts, rates and intervals, the difference and its interval,
+    every p value (primary, Holm, McNemar, clustered) and which question the primary answers."""
     buf = io.StringIO()
     writer = csv.writer(buf, lineterminator="\n")
     fields = [
         "baseline",
         "run",
         "task",
+        "inference",
         "n",
         "a",
         "b",
         "c",
         "d",
         "success_baseline",
+        "ci_baseline_low",
+        "ci_baseline_high",
         "success_other",
+        "ci_other_low",
+        "ci_other_high",
+        "ci_method",
         "diff",
         "diff_low",
         "diff_high",
-        "statistic",
+        "diff_ci_method",
         "p_value",
-        "method",
+        "p_method",
         "p_holm",
-        "p_clustered",
+        "min_attainable_p",
+        "scenes",
+        "statistic",
+        "p_mcnemar",
+        "method",
+        "p_obuchowski",
+        "p_durkalski",
+        "p_signflip",
     ]
     writer.writerow(fields)
     for run, c in zip(report.others, report.comparisons, strict=True):
         for t in [*c.tasks, c.pooled]:
-            j = t.to_json()
             writer.writerow(
                 [
                     report.baseline.label,
                     run.label,
                     t.task,
+                    t.inference,
                     t.n,
                     t.a,
                     t.b,
                     t.c,
                     t.d,
-                    j["success_baseline"],
-                    j["success_other"],
+                    t.rate_base.estimate,
+                    t.rate_base.low,
+                    t.rate_base.high,
+                    t.rate_other.estimate,
+                    t.rate_other.low,
+                    t.rate_other.high,
+                    t.rate_base.method,
                     t.diff.estimate,
                     t.diff.low,
                     t.diff.high,
-                    j["statistic"],
+                    t.diff.method,
+                    t.p_value,
+                    t.p_method,
+                    t.p_holm,
+                    t.min_p,
+                    t.n_clusters,
+                    t.mcnemar.statistic,
                     t.mcnemar.p_value,
                     t.mcnemar.method,
-                    t.p_holm,
-                    j["p_clustered"],
+                    t.clustered_p("obuchowski"),
+                    t.clustered_p("durkalski"),
+                    t.clustered_p("sign-flip"),
                 ]
             )
     return buf.getvalue()
@@ -331,10 +419,14 @@ def report_json(report: CompareReport) -> dict[str, Any]:
             "manifest_digest": run.info["suite"]["manifest_digest"],
         }
 
+    from evalharness.compare import QUESTIONS
+
     return _clean(
         {
             "baseline": run_json(report.baseline),
             "alpha": report.alpha,
+            "inference": report.inference,
+            "question": QUESTIONS[report.inference],
             "comparisons": [
                 {
                     "run": run_json(run),

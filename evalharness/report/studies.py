@@ -135,6 +135,8 @@ def variance_table(rows: Sequence[VarianceRow]) -> tuple[list[str], list[list[st
         "min %",
         "max %",
         "binomial std %",
+        "conditional std %",
+        "std 95% CI",
     ]
     body = [
         [
@@ -146,6 +148,8 @@ def variance_table(rows: Sequence[VarianceRow]) -> tuple[list[str], list[list[st
             pct(min(r.rates), 2),
             pct(max(r.rates), 2),
             pct(r.binomial_std, 2),
+            pct(r.conditional_std, 2),
+            "[{}, {}]".format(*(pct(x, 2) for x in r.std_interval())),
         ]
         for r in rows
     ]
@@ -165,9 +169,13 @@ def variance_markdown(rows: Sequence[VarianceRow], command: str, fixed_noise: bo
             "",
             f"Command: `{command}`",
             "",
-            f"Same scenes, {how}. std is the sample standard deviation over repeats (ddof=1);"
-            " binomial std is sqrt(p(1-p)/N) at the mean rate, the spread expected for"
-            " independent trials.",
+            f"Same scenes, {how}. std is the sample standard deviation over repeats (ddof=1),"
+            " with a chi-square 95% interval. Two references: binomial std is sqrt(p(1-p)/N) at"
+            " the mean rate (every trial a fresh draw from the pooled rate); conditional std is"
+            " sqrt(sum_i T p_i(1-p_i))/N over the scenes' own rates p_i, estimated from all"
+            " repeats: the spread of independent trials on these fixed scenes. The conditional"
+            " one is the reference for fixed scenes; it is below the binomial one whenever"
+            " scenes differ.",
             "",
             md_table(headers, body),
             "",
@@ -179,7 +187,24 @@ def variance_plot(rows: Sequence[VarianceRow], path: Path) -> None:
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(6, 4))
     n = [r.trials_per_episode for r in rows]
-    ax.plot(n, [100 * r.std for r in rows], marker="o", label="observed std (ddof=1)")
+    std = [100 * r.std for r in rows]
+    bands = [r.std_interval() for r in rows]
+    ax.errorbar(
+        n,
+        std,
+        yerr=[[s - 100 * lo for s, (lo, _) in zip(std, bands, strict=True)],
+              [100 * hi - s for s, (_, hi) in zip(std, bands, strict=True)]],
+        marker="o",
+        capsize=3,
+        label="observed std (ddof=1), 95% CI",
+    )  # fmt: skip
+    ax.plot(
+        n,
+        [100 * r.conditional_std for r in rows],
+        marker="^",
+        linestyle=":",
+        label="conditional sqrt(sum T p_i(1-p_i))/N",
+    )
     ax.plot(
         n,
         [100 * r.binomial_std for r in rows],

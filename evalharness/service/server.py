@@ -127,7 +127,7 @@ class PolicyServer:
         identity: dict[str, Any],
         token: str,
         max_batch: int = 16,
-        max_wait_ms: float = 2.0,
+        max_wait_ms: float = 0.0,
         max_message: int = wire.DEFAULT_MAX_MESSAGE,
     ) -> None:
         self.policy = policy
