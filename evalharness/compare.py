@@ -287,6 +287,7 @@ class Comparison:
     tasks: tuple[TableResult, ...]
     pooled: TableResult
     pairing: Pairing = field(repr=False)
+    sequential: dict[str, Any] | None = None  # the other run stopped sequentially: its decision
 
 
 @dataclass(frozen=True)
@@ -474,9 +475,17 @@ def compare_runs(
     others = rest
     comparisons = []
     for run in others:
-        pairing = pair_runs(baseline, run, allow_partial, errors)
+        if baseline.sequential is not None:
+            raise EvalHarnessError(
+                f"{baseline.path} stopped sequentially: compare it as the other run, against"
+                " the baseline it was run against"
+            )
+        decision = _sequential_decision(baseline, run)
+        # a sequential run holds the trials its stopping rule chose: pair what it has
+        pairing = pair_runs(baseline, run, allow_partial or decision is not None, errors)
         opts = TableOptions(method, threshold, confidence=1 - alpha, inference=inference)
-        comparisons.append(compare_pairing(pairing, run.label, opts))
+        comparison = compare_pairing(pairing, run.label, opts)
+        comparisons.append(replace(comparison, sequential=decision))
     stages = []
     names = stage_names(baseline.trials)
     if names and comparisons:
@@ -490,15 +499,34 @@ def compare_runs(
     )
 
 
+def _sequential_decision(baseline: Run, run: Run) -> dict[str, Any] | None:
+    """The other run's sequential decision, checked to be about this baseline."""
+    from evalharness.sequential import run_digest
+
+    if run.sequential is None:
+        return None
+    if run.sequential["baseline_digest"] != run_digest(baseline):
+        raise EvalHarnessError(
+            f"{run.path} stopped sequentially against {run.sequential['against']}, not against"
+            f" {baseline.path}: its decision says nothing about this baseline"
+        )
+    return run.sequential
+
+
 def report_warnings(report: CompareReport) -> list[str]:
     """What a reader of the comparison must not miss: incomplete run files, trials dropped by
     --allow-partial, pairs excluded for errors, tasks that exclusion emptied."""
     out = []
     for run in (report.baseline, *report.others):
-        if not run.complete or run.missing:
+        if (not run.complete or run.missing) and run.sequential is None:
             out.append(f"run {run.label} is incomplete: {run.state()}")
     for run, c in zip(report.others, report.comparisons, strict=True):
         p = c.pairing
+        if c.sequential is not None:
+            out.append(
+                f"run {run.label} stopped sequentially: its fixed-n p values are not valid"
+                " (the sample size was not fixed); the decision is the e-process's"
+            )
         if p.dropped_base or p.dropped_other:
             out.append(
                 f"{len(p.frame)} trials paired; dropped as unpaired (--allow-partial):"

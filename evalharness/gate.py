@@ -193,6 +193,8 @@ def decide(
     if not 0 < alpha < 1:
         raise ValueError(f"alpha must be in (0, 1), got {alpha}")
     pooled = comparison.pooled
+    if comparison.sequential is not None:
+        return _decide_sequential(comparison, alpha, require, max_error_rate, notes)
     tables = [pooled]
     if per_task:
         vanished = comparison.pairing.vanished
@@ -235,6 +237,33 @@ def decide(
         ]
     passed = all(c.passed for c in checks)
     return GateDecision(passed, require, alpha, tuple(checks), tuple(warnings))
+
+
+def _decide_sequential(
+    comparison: Comparison,
+    alpha: float,
+    require: str,
+    max_error_rate: float,
+    notes: tuple[str, ...],
+) -> GateDecision:
+    """A candidate that stopped sequentially: the gate's verdict is the e-process's decision
+    (at the run's own alpha), never a fixed-n p value."""
+    from evalharness.sequential import describe
+
+    seq = comparison.sequential
+    assert seq is not None
+    worse = seq["decision"] == "rejected" and seq["direction"] == "baseline better"
+    better = seq["decision"] == "rejected" and seq["direction"] == "candidate better"
+    text = describe(seq)
+    if require == "no-regression":
+        check = Check("pooled", not worse, ("significant regression: " if worse else "") + text)
+    else:
+        check = Check("pooled", better, ("" if better else "improvement not shown: ") + text)
+    warnings = [*notes]
+    if seq["alpha"] != alpha:
+        warnings.append(f"the sequential test ran at alpha={seq['alpha']}, not --alpha {alpha}")
+    checks = (_infrastructure(comparison, max_error_rate), check)
+    return GateDecision(all(c.passed for c in checks), require, alpha, checks, tuple(warnings))
 
 
 def junit_xml(decision: GateDecision, suite_name: str = "evalharness.gate") -> str:

@@ -22,9 +22,11 @@ from evalharness.outputs import ensure_dir
 from evalharness.policies.loader import policy_identity, policy_modules
 from evalharness.record.reader import Run, read_run
 from evalharness.record.reader import trial_key_string as key_string_of
+from evalharness.record.schema import SEQUENTIAL_METADATA
 from evalharness.record.writer import RunWriter, copy_run
 from evalharness.rollout import OK, TrialRecord
 from evalharness.scenarios import Scenario, Trial, key_string
+from evalharness.sequential import SequentialMonitor, plan_sequential
 from evalharness.service.local import (
     START_TIMEOUT,
     TOKEN_ENV,
@@ -62,9 +64,16 @@ class RunConfig:
     policy_service: bool = False  # build the policy once, in a policy process (see service/)
     max_batch: int = 16
     max_wait_ms: float = 0.0
+    sequential_against: Path | None = None  # stop early validly (see sequential.py)
+    sequential_alpha: float = 0.05
+    max_trials: int | None = None
 
 
 __all__ = ["RunFailed", "RunInterrupted"]  # raised by execute(); defined in errors.py
+
+
+class _Decided(Exception):
+    """A sequential run reached its decision: stop the executor (not an error)."""
 
 
 def _slug(text: str) -> str:
@@ -173,6 +182,7 @@ class PreparedRun:
     planned: int
     previous: Run | None = None
     service: LocalService | None = None
+    monitor: SequentialMonitor | None = None
 
     def release(self) -> None:
         """Stop the workers and the policy process (when the run will not execute)."""
@@ -191,6 +201,7 @@ _RESUME_FIELDS = (
     ("scenario (trial manifest)", ("suite", "manifest_digest")),
     ("seed", ("seed",)),
     ("noise repeat", ("repeat",)),
+    ("sequential design", ("sequential",)),
 )
 
 
@@ -320,7 +331,15 @@ def prepare(cfg: RunConfig) -> PreparedRun:
             policy.close()
         info = run_info(cfg, suite, served)
         info["command"] = cfg.command or " ".join(sys.argv)
+        monitor = None
+        if cfg.sequential_against is not None:
+            trials, monitor, info["sequential"] = plan_sequential(
+                cfg.scenario, trials, cfg.sequential_against, cfg.sequential_alpha, cfg.max_trials
+            )
         previous = _previous(cfg, info)
+        if monitor is not None and previous is not None:
+            for record in previous.records:
+                monitor.add(key_string_of(record), record["status"], record["success"])
     except BaseException:
         if executor is not None:
             executor.shutdown()
@@ -336,6 +355,8 @@ def prepare(cfg: RunConfig) -> PreparedRun:
             previous = _without(previous, retried)
         done = set(previous.trials["key"]) if len(previous.trials) else set()
         todo = [t for t in trials if key_string(t.key, t.repeat) not in done]
+        if monitor is not None and monitor.decision is not None:
+            todo = []  # the sequential run has decided: nothing more to run
         resumes = [
             *previous.info.get("resumes", []),
             {
@@ -347,7 +368,7 @@ def prepare(cfg: RunConfig) -> PreparedRun:
             },
         ]
         info = {**previous.info, "resumes": resumes}
-    prepared = PreparedRun(cfg, todo, info, executor, len(trials), previous, service)
+    prepared = PreparedRun(cfg, todo, info, executor, len(trials), previous, service, monitor)
     if not todo:
         prepared.release()
     return prepared
@@ -377,7 +398,11 @@ def execute(
     log_times = {t.key: t.log_time for t in trials}
     records: list[TrialRecord] = []
     errors = 0
+    monitor = prepared.monitor
     with _open_writer(prepared) as writer:
+        unrecorded = prepared.previous is None or prepared.previous.sequential is None
+        if monitor is not None and monitor.decision is not None and unrecorded:
+            writer.add_metadata(SEQUENTIAL_METADATA, monitor.decision)
 
         def record(rec: TrialRecord) -> None:
             nonlocal errors
@@ -385,6 +410,11 @@ def execute(
             records.append(rec)
             if on_record is not None:
                 on_record(rec)
+            if monitor is not None and monitor.decision is None:
+                decision = monitor.add(key_string(rec.key, rec.repeat), rec.status, rec.success)
+                if decision is not None:
+                    writer.add_metadata(SEQUENTIAL_METADATA, decision)
+                    raise _Decided
             errors += rec.status != "ok"
             if cfg.max_errors is not None and errors > cfg.max_errors:
                 groups = error_groups(records)
@@ -398,7 +428,9 @@ def execute(
 
         try:
             if trials:
-                prepared.executor.run(trials, record)
+                prepared.executor.run(trials, record, ordered=monitor is not None)
+        except _Decided:
+            pass  # the workers are stopped; the trials still running are not needed
         except KeyboardInterrupt:
             raise RunInterrupted(cfg.out, writer.count, prepared.planned) from None
         finally:

@@ -70,3 +70,15 @@ def trial_seeds(
 def generator(seed: int) -> np.random.Generator:
     """The generator every consumer of a derived seed uses (PCG64)."""
     return np.random.Generator(np.random.PCG64(seed))
+
+
+ORDER = 2  # spawn-key namespace of the sequential run order (scenes 0, noise 1)
+
+
+def trial_order(master_seed: int, n_trials: int) -> list[int]:
+    """The order in which a sequential run (`run --sequential-against`) executes and monitors
+    its n planned trials: a permutation drawn from the master seed alone, never from outcomes.
+    A random order makes the arriving discordant pairs exchangeable across the fixed scenes,
+    which the anytime-valid e-process needs (fed scene by scene it is not valid)."""
+    rng = np.random.Generator(np.random.PCG64(_seed(master_seed, (ORDER,))))
+    return [int(i) for i in rng.permutation(n_trials)]

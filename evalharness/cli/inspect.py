@@ -59,7 +59,7 @@ def inspect_cmd(path: Path, as_json: bool, repair: Path | None) -> None:
     hint = ""
     if not run.complete:
         hint = " (all recoverable; `--repair OUT` writes a valid copy)"
-    elif run.missing:
+    elif run.missing and run.sequential is None:
         hint = " (rerun the command with --resume to record the missing ones)"
     lines = [
         f"run file:   {path}",

@@ -11,6 +11,7 @@ import click
 
 from evalharness.cli import exit_codes
 from evalharness.cli.options import (
+    PROBABILITY,
     execution_options,
     policy_options,
     service_options,
@@ -86,6 +87,28 @@ def make_config(
     "-seed<seed>.mcap).",
 )
 @click.option(
+    "--sequential-against",
+    type=click.Path(dir_okay=False, exists=False, path_type=Path),
+    default=None,
+    metavar="BASELINE.mcap",
+    help="Run the plan in a seeded random order, pair each trial with BASELINE's and stop as"
+    " soon as the anytime-valid e-process decides (E >= 1/alpha), or at --max-trials.",
+)
+@click.option(
+    "--alpha",
+    type=PROBABILITY,
+    default=0.05,
+    show_default=True,
+    help="With --sequential-against: the level of the sequential test.",
+)
+@click.option(
+    "--max-trials",
+    type=click.IntRange(min=1),
+    default=None,
+    metavar="N",
+    help="With --sequential-against: stop after N trials without a decision (the budget).",
+)
+@click.option(
     "--resume",
     is_flag=True,
     help="Continue an interrupted run file: keep its trials, run only the missing ones. "
@@ -110,6 +133,9 @@ def run(
     max_batch: int,
     max_wait_ms: float,
     out: Path | None,
+    sequential_against: Path | None,
+    alpha: float,
+    max_trials: int | None,
     resume: bool,
 ) -> None:
     """Evaluate a policy on a suite: run every planned trial, record each to an MCAP run file,
@@ -119,8 +145,10 @@ def run(
     Example:
       evalharness run --policy plugin:oracle --suite metaworld-mt10 --episodes 2 --trials 3
     """
+    from evalharness.errors import EvalHarnessError
     from evalharness.report.summary import render_summary, summarize
     from evalharness.runner import check_usable, error_groups, execute, format_error_groups, prepare
+    from evalharness.sequential import describe
 
     cfg = make_config(
         policy_spec,
@@ -141,7 +169,12 @@ def run(
         policy_service=policy_service,
         max_batch=max_batch,
         max_wait_ms=max_wait_ms,
+        sequential_against=sequential_against,
+        sequential_alpha=alpha,
+        max_trials=max_trials,
     )
+    if sequential_against is None and (max_trials is not None or alpha != 0.05):
+        raise EvalHarnessError("--alpha and --max-trials apply to --sequential-against only")
     prepared = prepare(cfg)
     earlier = list(prepared.previous.records if prepared.previous else ())
     if prepared.previous is not None:
@@ -173,6 +206,8 @@ def run(
     )
     for line in format_error_groups(error_groups(everything)):
         click.echo(line)
+    if prepared.monitor is not None and prepared.monitor.decision is not None:
+        click.echo(describe(prepared.monitor.decision))
     click.echo(f"run file: {cfg.out} ({len(everything)} trials)")
     check_usable(everything, cfg.out, details=False)
 

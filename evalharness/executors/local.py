@@ -144,10 +144,15 @@ class _Worker:
 
 
 class _Queue:
-    """Pending trials per task, in plan order; hands a worker more of the task it has."""
+    """Pending trials per task, in plan order; hands a worker more of the task it has (or,
+    `ordered`, strictly the given order: a sequential run consumes its results in order)."""
 
-    def __init__(self, trials: Sequence[Trial]) -> None:
+    def __init__(self, trials: Sequence[Trial], ordered: bool = False) -> None:
         self.by_task: dict[str, deque[Trial]] = {}
+        self.ordered = ordered
+        if ordered:
+            self.by_task[""] = deque(trials)
+            return
         for trial in trials:
             self.by_task.setdefault(trial.key.task, deque()).append(trial)
 
@@ -157,9 +162,12 @@ class _Queue:
     def push_front(self, trials: Sequence[Trial]) -> None:
         """Give back trials that were sent to a worker but never started."""
         for trial in reversed(trials):
-            self.by_task.setdefault(trial.key.task, deque()).appendleft(trial)
+            key = "" if self.ordered else trial.key.task
+            self.by_task.setdefault(key, deque()).appendleft(trial)
 
     def pop(self, last_task: str | None, busy_tasks: set[str]) -> Trial:
+        if self.ordered:
+            return self.by_task[""].popleft()
         if last_task is not None and self.by_task.get(last_task):
             return self.by_task[last_task].popleft()
         nonempty = [t for t, q in self.by_task.items() if q]
@@ -212,8 +220,13 @@ class LocalExecutor:
             worker.kill()
         self._pool = []
 
-    def run(self, trials: Sequence[Trial], on_record: Callable[[TrialRecord], None]) -> None:
-        queue = _Queue(trials)
+    def run(
+        self,
+        trials: Sequence[Trial],
+        on_record: Callable[[TrialRecord], None],
+        ordered: bool = False,
+    ) -> None:
+        queue = _Queue(trials, ordered)
         self.start(len(trials))
         pool, self._pool = self._pool, []
         try:

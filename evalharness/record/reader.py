@@ -27,6 +27,7 @@ from evalharness.record.schema import (
     PROFILE,
     RUN_METADATA,
     SCENARIO_ATTACHMENT,
+    SEQUENTIAL_METADATA,
     TRIAL_TOPIC,
     check_trial,
 )
@@ -70,6 +71,7 @@ class Run:
     records: tuple[dict[str, Any], ...] = ()
     log_times: tuple[int, ...] = ()
     name: str | None = None  # the label reports use (compare --label); default: the file stem
+    sequential: dict[str, Any] | None = None  # a sequential run's decision (when it stopped)
 
     @property
     def label(self) -> str:
@@ -90,16 +92,28 @@ class Run:
         recorded = f"{len(self.trials)} recorded of {self.planned} planned trials"
         if not self.complete:
             return f"INCOMPLETE FILE ({self.problem or 'no footer'}): {recorded}"
+        if self.sequential is not None:
+            return (
+                f"closed cleanly; stopped sequentially ({self.sequential['decision']}): {recorded}"
+            )
         if self.missing:
             return f"closed cleanly, but INCOMPLETE RUN: {recorded} ({self.missing} missing)"
         return f"complete: closed cleanly, {recorded}"
+
+
+def _decode_metadata(metadata: dict[str, str], where: str) -> dict[str, Any]:
+    text = metadata.get("json", "")
+    if hashlib.sha256(text.encode()).hexdigest() != metadata.get("sha256"):
+        raise EvalHarnessError(f"{where}: metadata is corrupted (digest mismatch)")
+    data: dict[str, Any] = json.loads(text)
+    return data
 
 
 def _decode_info(metadata: dict[str, str], where: str) -> dict[str, Any]:
     text = metadata.get("json", "")
     if hashlib.sha256(text.encode()).hexdigest() != metadata.get("sha256"):
         raise EvalHarnessError(f"{where}: run metadata is corrupted (digest mismatch)")
-    info = json.loads(text)
+    info: dict[str, Any] = json.loads(text)
     version = info.get("schema_version")
     if version != SCHEMA_VERSION:
         raise EvalHarnessError(
@@ -133,6 +147,7 @@ def _read(fh: Any, path: Path, where: str) -> Run:
     log_times: list[int] = []
     seen: set[str] = set()
     complete, problem = False, None
+    sequential: dict[str, Any] | None = None
     reader = StreamReader(fh, validate_crcs=True, record_size_limit=64 << 20)
     try:
         for index, record in enumerate(reader.records):
@@ -145,6 +160,8 @@ def _read(fh: Any, path: Path, where: str) -> Run:
                 raise EvalHarnessError(f"{where}: run metadata missing")
             if isinstance(record, Metadata) and record.name == RUN_METADATA:
                 info = _decode_info(record.metadata, where)
+            elif isinstance(record, Metadata) and record.name == SEQUENTIAL_METADATA:
+                sequential = _decode_metadata(record.metadata, where)
             elif isinstance(record, Attachment):
                 attachments[record.name] = bytes(record.data)
             elif isinstance(record, Channel) and record.topic == TRIAL_TOPIC:
@@ -183,6 +200,7 @@ def _read(fh: Any, path: Path, where: str) -> Run:
         problem=problem,
         records=tuple(records),
         log_times=tuple(log_times),
+        sequential=sequential,
     )
 
 

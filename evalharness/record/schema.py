@@ -20,6 +20,7 @@ import json
 
 PROFILE = "evalharness"
 RUN_METADATA = "evalharness.run"
+SEQUENTIAL_METADATA = "evalharness.sequential"  # a sequential run's decision, when it stopped
 TRIAL_TOPIC = "/evalharness/trial"
 TRIAL_SCHEMA_NAME = "evalharness.trial"
 SCENARIO_ATTACHMENT = "scenario.toml"

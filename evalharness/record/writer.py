@@ -16,6 +16,7 @@ from evalharness.record.schema import (
     PROFILE,
     RUN_METADATA,
     SCENARIO_ATTACHMENT,
+    SEQUENTIAL_METADATA,
     TRIAL_SCHEMA_BYTES,
     TRIAL_SCHEMA_NAME,
     TRIAL_TOPIC,
@@ -60,6 +61,12 @@ class RunWriter:
         self._channel = self._writer.register_channel(TRIAL_TOPIC, "json", schema_id)
         self._count = 0
         self._closed = False
+        self._fh.flush()
+
+    def add_metadata(self, name: str, data: dict[str, Any]) -> None:
+        """A further metadata record (e.g. a sequential run's decision), digested like the run
+        info, flushed at once."""
+        self._writer.add_metadata(name, encode_info(data))
         self._fh.flush()
 
     def write(self, record: TrialRecord, log_time: int) -> None:
@@ -109,4 +116,6 @@ def copy_run(run: Any, path: str | Path, info: dict[str, Any] | None = None) -> 
     writer = RunWriter(path, info or run.info, run.scenario_text, run.manifest)
     for message, log_time in zip(run.records, run.log_times, strict=True):
         writer.write_raw(message, log_time)
+    if getattr(run, "sequential", None):
+        writer.add_metadata(SEQUENTIAL_METADATA, run.sequential)
     return writer

@@ -50,6 +50,13 @@ def _notes(c: Comparison) -> list[str]:
         f"NOT TESTED: task {task}: all its {n} pairs excluded (error/timeout on a side)"
         for task, n in p.vanished
     ]
+    if c.sequential is not None:
+        from evalharness.sequential import describe
+
+        notes.append(
+            "SEQUENTIAL: " + describe(c.sequential) + "; the p columns show 'seq': fixed-n"
+            " p values are not valid for a run whose sample size was not fixed"
+        )
     return notes
 
 
@@ -110,7 +117,12 @@ def _row(t: TableResult, alpha: float, pooled: bool = False) -> list[str]:
 
 
 def _rows(report: CompareReport, c: Comparison) -> list[list[str]]:
-    return [*(_row(t, report.alpha) for t in c.tasks), _row(c.pooled, report.alpha, True)]
+    rows = [*(_row(t, report.alpha) for t in c.tasks), _row(c.pooled, report.alpha, True)]
+    if c.sequential is not None:  # no fixed-n p for a run whose sample size was not fixed
+        for row in rows:
+            row[9], row[11] = "seq", "seq"
+            row[12] = row[13] = "-" if report.inference == "scenes" else row[12]
+    return rows
 
 
 def footnote(report: CompareReport) -> str:
@@ -408,6 +420,16 @@ def _clean(obj: Any) -> Any:
     return obj
 
 
+_FIXED_N = ("p_value", "p_holm", "p_mcnemar", "p_clustered", "statistic", "clustered")
+
+
+def _table_json(t: TableResult, c: Comparison) -> dict[str, Any]:
+    data = t.to_json()
+    if c.sequential is not None:  # not valid after optional stopping: not presented
+        data.update(dict.fromkeys(_FIXED_N))
+    return data
+
+
 def report_json(report: CompareReport) -> dict[str, Any]:
     def run_json(run: Run) -> dict[str, Any]:
         return {
@@ -440,8 +462,9 @@ def report_json(report: CompareReport) -> dict[str, Any]:
                         "other": c.pairing.errors_other,
                         "excluded_pairs": c.pairing.excluded,
                     },
-                    "tasks": [t.to_json() for t in c.tasks],
-                    "pooled": c.pooled.to_json(),
+                    "sequential": c.sequential,
+                    "tasks": [_table_json(t, c) for t in c.tasks],
+                    "pooled": _table_json(c.pooled, c),
                 }
                 for run, c in zip(report.others, report.comparisons, strict=True)
             ],
