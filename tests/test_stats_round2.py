@@ -337,3 +337,58 @@ def test_conditional_variance_reference_for_fixed_scenes():
     s = np.std([0.1, 0.2, 0.15, 0.3, 0.25], ddof=1)
     assert lo == pytest.approx(s * math.sqrt(4 / stats.chi2.ppf(0.975, 4)))
     assert hi == pytest.approx(s * math.sqrt(4 / stats.chi2.ppf(0.025, 4)))
+
+
+# -- (4): planning with scenes -------------------------------------------------------------------
+
+
+def test_simulated_power_agrees_with_the_exact_power_of_the_pairs_formula():
+    """One homogeneous scene, independent trials: the simulation of the harness's McNemar must
+    reproduce the exact power computed by enumeration (stats.power.exact_power)."""
+    from evalharness.stats.design import Effect, power
+    from evalharness.stats.power import exact_power
+
+    effect = Effect(0.7, 0.5)
+    p10, p01 = 0.7 * 0.5, 0.5 * 0.3
+    sim = power(effect, 1, 80, "scenes", sims=4000, seed=3)
+    exact = exact_power(80, p10, p01, 0.05, "auto")
+    assert abs(sim.power - exact) < 3 * sim.mc_se + 1e-9
+
+
+def test_at_600_rollouts_more_scenes_beat_the_5_by_15_layout_for_population_claims():
+    from evalharness.stats.design import Effect, power
+
+    effect = Effect(0.6, 0.5, dispersion=0.2, effect_sd=0.15)
+    study = power(effect, 40, 15, "population", sims=1000, seed=1)  # 8 tasks x 5 scenes x 15
+    wide = power(effect, 120, 5, "population", sims=1000, seed=1)
+    widest = power(effect, 300, 2, "population", sims=1000, seed=1)
+    assert wide.power > study.power + 3 * math.hypot(wide.mc_se, study.mc_se)
+    assert widest.power >= wide.power - 3 * math.hypot(wide.mc_se, widest.mc_se)
+    per_task = power(effect, 5, 15, "population", sims=200, seed=1)
+    assert per_task.power == 0.0  # 5 scenes: the sign-flip test cannot reach 0.05
+
+
+def test_plan_cli_rates_pilot_search_and_json(tmp_path, cli):
+    classic = cli("plan", "--p10", "0.35", "--p01", "0.15", "--json")
+    via_rates = cli("plan", "--rates", "0.7,0.5", "--json")  # independent: p10 .35, p01 .15
+    assert json.loads(classic.stdout)["exact_pairs"] == json.loads(via_rates.stdout)["exact_pairs"]
+    searched = json.loads(
+        cli("plan", "--rates", "0.6,0.5", "--dispersion", "0.2", "--effect-sd", "0.15",
+            "--budget", "600", "--inference", "population", "--sims", "300", "--json").stdout
+    )  # fmt: skip
+    designs = searched["search_population"]["designs"]
+    assert all(d["rollouts"] <= 600 for d in designs) and searched["search_population"]["cheapest"]
+    text = SCENES.format(episodes=6, trials=5)
+    a, b = tmp_path / "a.mcap", tmp_path / "b.mcap"
+    write_run(a, lambda t: (t.key.trial < 4, "ok"), text)  # 80 % on every scene
+    write_run(b, lambda t: (t.key.trial < 2 + t.key.episode % 2 * 2, "ok"), text)  # 40 / 80 %
+    pilot = json.loads(
+        cli("plan", "--pilot", str(a), str(b), "--scenes", "20", "--trials-per-scene", "5",
+            "--sims", "200", "--json").stdout
+    )  # fmt: skip
+    assert pilot["pilot"]["rate_a"] == pytest.approx(0.8)
+    assert pilot["pilot"]["rate_b"] == pytest.approx(0.6)
+    assert pilot["pilot"]["effect_sd"] > 0.1  # the gap is 0 on half the scenes, 40 on the rest
+    assert 0 <= pilot["scenes"]["power"] <= 1 and "population" in pilot
+    bad = cli("plan", "--rates", "0.7")
+    assert bad.returncode == 2 and "--rates takes two success rates" in bad.stderr

@@ -1,6 +1,10 @@
-"""`evalharness plan`: pairs needed for a paired comparison."""
+"""`evalharness plan`: how many pairs, scenes and trials a comparison needs."""
 
 from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
 
 import click
 
@@ -10,16 +14,152 @@ from evalharness.cli.options import METHODS, PROBABILITY, FiniteFloatRange
 _RATE = FiniteFloatRange(0, 1)
 
 
+def _rates(value: str | None) -> tuple[float, float] | None:
+    from evalharness.errors import EvalHarnessError
+
+    if value is None:
+        return None
+    try:
+        a, b = (float(x) for x in value.split(","))
+    except ValueError:
+        raise EvalHarnessError(f"--rates takes two success rates A,B, got {value!r}") from None
+    if not (0 < a < 1 and 0 < b < 1):
+        raise EvalHarnessError(f"--rates must be in (0, 1), got {value!r}")
+    return a, b
+
+
 @click.command(epilog=exit_codes(0, 2))
-@click.option("--p10", type=_RATE, required=True, help="P(only the baseline succeeds).")
-@click.option("--p01", type=_RATE, required=True, help="P(only the candidate succeeds).")
+@click.option("--p10", type=_RATE, default=None, help="P(only the baseline succeeds).")
+@click.option("--p01", type=_RATE, default=None, help="P(only the candidate succeeds).")
+@click.option(
+    "--rates",
+    default=None,
+    metavar="A,B",
+    help="Success rates of baseline and candidate (instead of --p10/--p01).",
+)
+@click.option(
+    "--discordance",
+    type=_RATE,
+    default=None,
+    help="With --rates: P(the two disagree on a trial) (default: independent trials).",
+)
 @click.option("--alpha", type=PROBABILITY, default=0.05, show_default=True)
 @click.option("--power", type=PROBABILITY, default=0.8, show_default=True)
 @click.option("--method", type=click.Choice(METHODS), default="auto", show_default=True)
-def plan(p10: float, p01: float, alpha: float, power: float, method: str) -> None:
-    """Pairs needed to detect delta = p10 - p01 with discordance psi = p10 + p01: Connor's
-    (1987) formula and the smallest n whose exact power, for the test you will run, reaches
-    the target."""
+@click.option("--scenes", type=click.IntRange(min=1), default=None, help="Scenes of the design.")
+@click.option("--trials-per-scene", type=click.IntRange(min=1), default=None)
+@click.option(
+    "--dispersion",
+    type=FiniteFloatRange(0, 1, max_open=True),
+    default=0.0,
+    show_default=True,
+    help="Scene heterogeneity: the intra-class correlation of success across scenes.",
+)
+@click.option(
+    "--effect-sd",
+    type=FiniteFloatRange(min=0),
+    default=0.0,
+    show_default=True,
+    help="Spread (sd) of the gap between the policies across scenes.",
+)
+@click.option(
+    "--pilot",
+    nargs=2,
+    type=click.Path(path_type=Path),
+    default=None,
+    metavar="A.mcap B.mcap",
+    help="Estimate rates, dispersion, effect spread and discordance from two paired runs.",
+)
+@click.option(
+    "--budget",
+    type=click.IntRange(min=1),
+    default=None,
+    metavar="ROLLOUTS",
+    help="Search the cheapest scenes x trials-per-scene design within this many rollouts.",
+)
+@click.option(
+    "--inference",
+    type=click.Choice(["scenes", "population", "both"]),
+    default="both",
+    show_default=True,
+)
+@click.option("--sims", type=click.IntRange(min=100), default=2000, show_default=True)
+@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True)
+@click.option("--json", "as_json", is_flag=True, help="Print the plan as JSON.")
+def plan(
+    p10: float | None,
+    p01: float | None,
+    rates: str | None,
+    discordance: float | None,
+    alpha: float,
+    power: float,
+    method: str,
+    scenes: int | None,
+    trials_per_scene: int | None,
+    dispersion: float,
+    effect_sd: float,
+    pilot: tuple[Path, Path] | None,
+    budget: int | None,
+    inference: str,
+    sims: int,
+    seed: int,
+    as_json: bool,
+) -> None:
+    """Plan a paired comparison.
+
+    \b
+    Pairs: Connor's (1987) formula and the smallest n whose exact power, for the test you will
+    run, reaches --power, for delta = p10 - p01 (or from --rates and --discordance).
+    Scenes (--scenes/--trials-per-scene, --budget or --pilot): power of the harness's own tests
+    (McNemar for these scenes, the cluster sign-flip for the scene population) simulated with
+    scene heterogeneity (--dispersion, --effect-sd), and with --budget the cheapest design."""
+    from evalharness.errors import EvalHarnessError
+    from evalharness.stats.design import Effect
+
+    pair_rates = _rates(rates)
+    estimated: dict[str, float] = {}
+    try:
+        if pilot is not None:
+            effect, estimated = _pilot_effect(pilot)
+        elif pair_rates is not None:
+            effect = Effect(pair_rates[0], pair_rates[1], dispersion, effect_sd, discordance)
+        else:
+            effect = None
+    except ValueError as exc:
+        raise EvalHarnessError(str(exc)) from None
+    design_mode = scenes is not None or budget is not None or pilot is not None
+    if not design_mode:
+        if effect is not None:
+            delta = effect.rate_a - effect.rate_b
+            psi = effect.discordance or effect.discordance_range[1]
+            p10, p01 = (psi + delta) / 2, (psi - delta) / 2
+        if p10 is None or p01 is None:
+            raise EvalHarnessError("plan needs --p10 and --p01, or --rates A,B")
+        _pairs(p10, p01, alpha, power, method, as_json)
+        return
+    if effect is None:
+        raise EvalHarnessError("a design with scenes needs --rates A,B or --pilot A.mcap B.mcap")
+    _design(effect, estimated, scenes, trials_per_scene, budget, inference, alpha, power, sims,
+            seed, as_json)  # fmt: skip
+
+
+def _pilot_effect(pilot: tuple[Path, Path]) -> tuple[Any, dict[str, float]]:
+    from evalharness.compare import pair_runs
+    from evalharness.record.reader import read_run
+    from evalharness.stats.design import effect_from_pilot
+
+    a, b = read_run(pilot[0]), read_run(pilot[1])
+    frame = pair_runs(a, b, allow_partial=True).frame
+    frame_a = frame.rename(columns={"success_base": "success"})[
+        ["key", "task", "episode", "success"]
+    ]
+    frame_b = frame.rename(columns={"success_other": "success"})[
+        ["key", "task", "episode", "success"]
+    ]
+    return effect_from_pilot(frame_a, frame_b)
+
+
+def _pairs(p10: float, p01: float, alpha: float, power: float, method: str, as_json: bool) -> None:
     from evalharness.errors import EvalHarnessError
     from evalharness.stats.power import plan as make_plan
 
@@ -27,8 +167,71 @@ def plan(p10: float, p01: float, alpha: float, power: float, method: str) -> Non
         result = make_plan(p10, p01, alpha, power, method)
     except ValueError as exc:
         raise EvalHarnessError(str(exc)) from None
+    connor = int(-(-result.connor // 1))
+    if as_json:
+        click.echo(json.dumps({
+            "p10": p10, "p01": p01, "delta": p10 - p01, "psi": p10 + p01, "alpha": alpha,
+            "power": power, "method": method, "connor": result.connor, "connor_pairs": connor,
+            "exact_pairs": result.pairs, "exact_power": result.exact_power,
+        }, indent=2))  # fmt: skip
+        return
     click.echo(f"delta = {p10 - p01:+.4f}, psi = {p10 + p01:.4f}, alpha = {alpha}, power = {power}")
-    click.echo(
-        f"Connor (normal approximation): {result.connor:.2f} -> {int(-(-result.connor // 1))} pairs"
-    )
+    click.echo(f"Connor (normal approximation): {result.connor:.2f} -> {connor} pairs")
     click.echo(f"exact ({method} McNemar): {result.pairs} pairs (power {result.exact_power:.4f})")
+
+
+def _design(
+    effect: Any,
+    estimated: dict[str, float],
+    scenes: int | None,
+    trials: int | None,
+    budget: int | None,
+    inference: str,
+    alpha: float,
+    target: float,
+    sims: int,
+    seed: int,
+    as_json: bool,
+) -> None:
+    from evalharness.errors import EvalHarnessError
+    from evalharness.report.tables import render
+    from evalharness.stats.design import power, search
+
+    kinds = ["scenes", "population"] if inference == "both" else [inference]
+    out: dict[str, Any] = {"effect": {**effect.__dict__, "rho": effect.rho}, "alpha": alpha}
+    if estimated:
+        out["pilot"] = estimated
+    lines = [
+        f"rates {effect.rate_a:.3f} -> {effect.rate_b:.3f}, dispersion {effect.dispersion:.3f},"
+        f" effect sd {effect.effect_sd:.3f}, discordance"
+        f" {effect.discordance if effect.discordance is not None else 'independent'},"
+        f" alpha {alpha}, {sims} simulated studies per design"
+    ]
+    if budget is not None:
+        for kind in kinds:
+            designs, best = search(effect, budget, kind, alpha, target, sims, seed)
+            out[f"search_{kind}"] = {
+                "designs": [d.to_json() for d in designs],
+                "cheapest": best.to_json() if best else None,
+            }
+            rows = [[d.scenes, d.trials_per_scene, d.rollouts, f"{d.power:.3f}", f"{d.mc_se:.3f}"]
+                    for d in designs]  # fmt: skip
+            lines += ["", f"{kind}: designs within {budget} rollouts"]
+            lines.append(render(["scenes", "trials/scene", "rollouts", "power", "MC se"], rows))
+            lines.append(
+                f"cheapest reaching power {target}: {best.scenes} scenes x"
+                f" {best.trials_per_scene} trials ({best.rollouts} rollouts)"
+                if best
+                else f"no design within {budget} rollouts reaches power {target}"
+            )
+    else:
+        if scenes is None or trials is None:
+            raise EvalHarnessError("give --scenes and --trials-per-scene, or --budget to search")
+        for kind in kinds:
+            d = power(effect, scenes, trials, kind, alpha, sims, seed)
+            out[kind] = d.to_json()
+            lines.append(
+                f"{kind}: {scenes} scenes x {trials} trials: power {d.power:.3f}"
+                f" (MC se {d.mc_se:.3f})"
+            )
+    click.echo(json.dumps(out, indent=2) if as_json else "\n".join(lines))
