@@ -337,9 +337,6 @@ def prepare(cfg: RunConfig) -> PreparedRun:
                 cfg.scenario, trials, cfg.sequential_against, cfg.sequential_alpha, cfg.max_trials
             )
         previous = _previous(cfg, info)
-        if monitor is not None and previous is not None:
-            for record in previous.records:
-                monitor.add(key_string_of(record), record["status"], record["success"])
     except BaseException:
         if executor is not None:
             executor.shutdown()
@@ -355,8 +352,11 @@ def prepare(cfg: RunConfig) -> PreparedRun:
             previous = _without(previous, retried)
         done = set(previous.trials["key"]) if len(previous.trials) else set()
         todo = [t for t in trials if key_string(t.key, t.repeat) not in done]
-        if monitor is not None and monitor.decision is not None:
-            todo = []  # the sequential run has decided: nothing more to run
+        if monitor is not None:  # the recovered trials first, in the run's order
+            for record in previous.records:
+                monitor.add(key_string_of(record), record["status"], record["success"])
+            if monitor.decision is not None:
+                todo = []  # the sequential run has decided: nothing more to run
         resumes = [
             *previous.info.get("resumes", []),
             {

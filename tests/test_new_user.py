@@ -141,7 +141,10 @@ def test_errors_exclude_that_empties_the_table_or_a_task(tmp_path, cli):
     assert "NOT TESTED: task push-v3: all its 12 pairs excluded" in shown.stdout
     assert "task push-v3 is not tested" in shown.stderr
     gate = cli("gate", str(base), str(push_bad), "--errors", "exclude")
-    assert gate.returncode == 0 and "task push-v3 is not tested" in gate.stdout
+    assert gate.returncode == 1 and "task push-v3 is not tested" in gate.stdout
+    assert gate.stdout.startswith("FAIL: infrastructure")  # the errors fail their own check
+    tolerant = cli("gate", str(base), str(push_bad), "--max-error-rate", "1")
+    assert tolerant.returncode == 0 and "task push-v3 is not tested" in tolerant.stdout
     per_task = cli("gate", str(base), str(push_bad), "--errors", "exclude", "--per-task")
     assert "task push-v3 has no pairs left (12 excluded)" in one_line_error(per_task)
 
@@ -784,10 +787,12 @@ def test_underpowered_gate_says_so_and_can_fail(tmp_path, cli):
         str(junit),
         env={"GITHUB_STEP_SUMMARY": str(summary)},
     )
-    assert proc.returncode == 0  # p = 0.125 with b=4, c=0: not significant ...
-    assert "b=4 c=0, p=0.125" in proc.stdout
+    assert proc.returncode == 0  # one-sided p = 0.0625 with b=4, c=0: not significant ...
+    assert "b=4 c=0, p=0.0625, exact, one-sided" in proc.stdout
     assert "WARNING: UNDERPOWERED: pooled has 4 discordant pairs" in proc.stdout  # ... and said
-    assert "at least 6 discordant pairs are needed" in proc.stdout
+    assert "at least 5 discordant pairs are needed" in proc.stdout
+    two = cli("gate", str(base), str(zero), "--alternative", "two-sided")  # the case
+    assert "b=4 c=0, p=0.125" in two.stdout and "at least 6 discordant pairs" in two.stdout
     assert "UNDERPOWERED" in junit.read_text() and "UNDERPOWERED" in summary.read_text()
     assert cli("gate", str(base), str(zero), "--fail-underpowered").returncode == 1
     assert cli("gate", str(base), str(zero), "--min-discordant", "10").returncode == 1
