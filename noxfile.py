@@ -34,3 +34,4 @@ def bench(session: nox.Session) -> None:
     session.install("torch==2.13.0", "-e", ".[metaworld,learned]")
     session.run("python", "tests/benchmarks/bench_throughput.py", *session.posargs)
     session.run("python", "tests/benchmarks/bench_service.py")
+    session.run("python", "tests/benchmarks/bench_sequential.py")

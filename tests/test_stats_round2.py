@@ -392,3 +392,65 @@ def test_plan_cli_rates_pilot_search_and_json(tmp_path, cli):
     assert 0 <= pilot["scenes"]["power"] <= 1 and "population" in pilot
     bad = cli("plan", "--rates", "0.7")
     assert bad.returncode == 2 and "--rates takes two success rates" in bad.stderr
+
+
+def test_intervals_cover_what_their_question_targets():
+    """Coverage of every interval under the question it answers (seeded, MC se stated):
+    on fixed scenes Wilson and Tango cover the rate and the gap of these scenes; over a scene
+    population the cluster-robust t intervals cover the population rate and gap."""
+    from evalharness.stats.clustered import cluster_robust_difference
+    from evalharness.stats.intervals import tango
+
+    rng = np.random.default_rng(9)
+    reps, k, t = 1500, 40, 10
+    fixed_a = rng.beta(2, 2, size=k)
+    fixed_b = np.clip(fixed_a - 0.1, 0, 1)
+    cover = {"wilson": 0, "tango": 0, "cr_rate": 0, "cr_diff": 0}
+    big = rng.beta(2, 2, 400_000)  # the population gap (clipping makes it not exactly -0.1)
+    truth_gap = float(np.mean(np.clip(big - 0.1 + rng.normal(0, 0.1, big.size), 0, 1))) - 0.5
+    for _ in range(reps):
+        ya = rng.random((k, t)) < fixed_a[:, None]
+        yb = rng.random((k, t)) < fixed_b[:, None]
+        w = wilson(int(ya.sum()), k * t)
+        cover["wilson"] += w.low <= fixed_a.mean() <= w.high
+        a, b = int((ya & yb).sum()), int((ya & ~yb).sum())
+        c, d = int((~ya & yb).sum()), int((~ya & ~yb).sum())
+        g = tango(a, c, b, d)
+        cover["tango"] += g.low <= fixed_b.mean() - fixed_a.mean() <= g.high
+        pa = rng.beta(2, 2, size=k)  # a fresh population sample of scenes
+        pb = np.clip(pa - 0.1 + rng.normal(0, 0.1, size=k), 0, 1)
+        za, zb = rng.binomial(t, pa), rng.binomial(t, pb)
+        _, lo, hi = cluster_robust(za, np.full(k, t))
+        cover["cr_rate"] += lo <= 0.5 <= hi
+        _, lo, hi = cluster_robust_difference(za, zb, np.full(k, t))
+        cover["cr_diff"] += lo <= truth_gap <= hi
+    se = mc_se(0.95, reps)
+    for name, hits in cover.items():
+        assert hits / reps >= 0.95 - 3 * se - 0.01, (name, hits / reps)
+
+
+def test_population_gate_holds_its_level():
+    """--inference population, one-sided: scenes whose gap varies around 0 (the population null),
+    40 scenes: the gate fails at most alpha of the time."""
+    rng = np.random.default_rng(10)
+    reps, k, t = 600, 40, 6
+    fails = 0
+    episodes = np.repeat(np.arange(k), t)
+    for _ in range(reps):
+        pa = rng.beta(2, 2, size=k)
+        pb = np.clip(pa + rng.normal(0, 0.15, size=k), 0, 1)
+        u = rng.random(k * t)
+        ya, yb = u < pa[episodes], rng.random(k * t) < pb[episodes]
+        comparison = compare_pairing(
+            _pairing(ya, yb, episodes), opts=TableOptions(inference="population")
+        )
+        fails += not decide(comparison, 0.05).passed
+    assert fails / reps <= 0.05 + 2 * mc_se(0.05, reps)
+
+
+def test_footnote_no_longer_calls_obuchowski_optimistic(tmp_path, cli):
+    text = SCENES.format(episodes=2, trials=2)
+    a = tmp_path / "a.mcap"
+    write_run(a, lambda t: (True, "ok"), text)
+    out = cli("compare", str(a), str(a)).stdout
+    assert "optimistic" not in out and "conservative with few scenes" in out
