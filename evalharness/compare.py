@@ -528,8 +528,9 @@ def report_warnings(report: CompareReport) -> list[str]:
                 " (the sample size was not fixed); the decision is the e-process's"
             )
         if p.dropped_base or p.dropped_other:
+            why = "not run by the sequential run" if c.sequential else "--allow-partial"
             out.append(
-                f"{len(p.frame)} trials paired; dropped as unpaired (--allow-partial):"
+                f"{len(p.frame)} trials paired; dropped as unpaired ({why}):"
                 f" {p.dropped_base} of {report.baseline.label}, {p.dropped_other} of {run.label}"
             )
         for task, n in p.vanished:

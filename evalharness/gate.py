@@ -19,7 +19,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from evalharness.compare import QUESTIONS, Comparison, TableResult
-from evalharness.errors import EvalHarnessError
 from evalharness.stats.clustered import sign_flip, sign_flip_min_p
 from evalharness.stats.mcnemar import (
     DEFAULT_THRESHOLD,
@@ -185,7 +184,7 @@ def decide(
     """Decide (see the module doc). A pooled table whose test could not reject whatever the
     outcome is reported as UNDERPOWERED (a warning); it fails the gate with fail_underpowered,
     and so do fewer than min_discordant_pairs discordant pairs. A task that --errors exclude
-    emptied cannot be checked per task (EvalHarnessError). `notes` join the warnings."""
+    emptied fails its per-task check as "not tested". `notes` join the warnings."""
     if require not in REQUIREMENTS:
         raise ValueError(f"require must be one of {REQUIREMENTS}, got {require!r}")
     if alternative not in ALTERNATIVES:
@@ -196,21 +195,25 @@ def decide(
     if comparison.sequential is not None:
         return _decide_sequential(comparison, alpha, require, max_error_rate, notes)
     tables = [pooled]
+    untested: list[Check] = []
     if per_task:
-        vanished = comparison.pairing.vanished
-        if vanished:
-            raise EvalHarnessError(
-                "cannot decide --per-task: "
-                + ", ".join(f"task {t} has no pairs left ({k} excluded)" for t, k in vanished)
-                + " after --errors exclude"
-            )
         tables += list(comparison.tasks)
+        untested = [
+            Check(
+                task,
+                False,
+                f"{task}: not tested: all its {k} pairs were excluded for errors or timeouts"
+                " (--errors exclude); no regression can be ruled out in it",
+            )
+            for task, k in comparison.pairing.vanished
+        ]
     raw = [_p(t, require, alternative, threshold) for t in tables]
     family = holm([p for p, _ in raw]) if per_task else [raw[0][0]]
     checks = [_infrastructure(comparison, max_error_rate)]
     for t, (_, how), adjusted in zip(tables, raw, family, strict=False):
         label = "p_holm" if per_task else "p"
         checks.append(_check(t, require, alpha, adjusted, label, how))
+    checks += untested
     warnings = [f"the p values answer {QUESTIONS[pooled.inference]}", *notes]
     weak = underpowered(pooled, alpha, require, threshold, alternative)
     if weak is not None:

@@ -259,6 +259,16 @@ def _without(run: Run, keys: set[str]) -> Run:
     )
 
 
+def close_quietly(policy: Any) -> None:
+    """Call the policy's optional close(); a failure there never masks the first error."""
+    close = getattr(policy, "close", None)
+    if callable(close):
+        try:
+            close()
+        except Exception:
+            pass
+
+
 def _check_policy(policy: Any, cfg: RunConfig) -> None:
     """Ask the policy whether it can run this suite's tasks (its optional `validate`)."""
     validate = getattr(policy, "validate", None)
@@ -328,7 +338,7 @@ def prepare(cfg: RunConfig) -> PreparedRun:
             _check_policy(policy, cfg)
             served = policy.identity if service is not None or remote else None
         finally:
-            policy.close()
+            close_quietly(policy)
         info = run_info(cfg, suite, served)
         info["command"] = cfg.command or " ".join(sys.argv)
         monitor = None

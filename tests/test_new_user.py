@@ -145,8 +145,16 @@ def test_errors_exclude_that_empties_the_table_or_a_task(tmp_path, cli):
     assert gate.stdout.startswith("FAIL: infrastructure")  # the errors fail their own check
     tolerant = cli("gate", str(base), str(push_bad), "--max-error-rate", "1")
     assert tolerant.returncode == 0 and "task push-v3 is not tested" in tolerant.stdout
-    per_task = cli("gate", str(base), str(push_bad), "--errors", "exclude", "--per-task")
-    assert "task push-v3 has no pairs left (12 excluded)" in one_line_error(per_task)
+    junit = tmp_path / "per-task.xml"
+    per_task = cli(
+        "gate", str(base), str(push_bad), "--per-task", "--max-error-rate", "1",
+        "--junit", str(junit),
+    )  # fmt: skip
+    assert per_task.returncode == 1  # a task that could not be tested cannot pass
+    assert "push-v3: not tested: all its 12 pairs were excluded" in per_task.stdout
+    cases = {c.get("name"): c for c in ET.parse(junit).getroot().iter("testcase")}
+    assert cases["no-regression[push-v3]"].find("failure") is not None
+    assert cases["no-regression[reach-v3]"].find("failure") is None
 
 
 # 4. Every subcommand, bad inputs and unwritable outputs: a documented exit code, no traceback.
@@ -350,6 +358,29 @@ def test_a_closed_pipe_is_not_read_as_gate_failed(tmp_path):
         os.close(writer)
         assert closed.returncode not in (0, 1), (args, closed.returncode)  # SIGPIPE, not "failed"
         assert b"Traceback" not in closed.stderr
+
+
+def test_debug_shows_the_traceback_and_keeps_the_exit_code(tmp_path, cli):
+    proc = cli("--debug", "inspect", str(tmp_path / "missing.mcap"))
+    assert proc.returncode == 2
+    assert "Traceback" in proc.stderr and proc.stderr.strip().splitlines()[-1].startswith("error:")
+
+
+def test_a_plugin_without_close_is_fine_and_its_refusal_is_exit_2(tmp_path, cli):
+    plugin = tmp_path / "noclose.py"
+    plugin.write_text(
+        "import numpy as np\n"
+        "class P:\n"
+        "    def __init__(self, checkpoint=None, refuse=False): self.refuse = refuse\n"
+        "    def validate(self, adapter, tasks):\n"
+        "        if self.refuse: raise ValueError('not this suite')\n"
+        "    def reset(self, ctx): self.ctx = ctx\n"
+        "    def act(self, obs): return np.zeros(self.ctx.action_dim)\n"
+    )
+    args = ["run", "--policy", f"{plugin}:P", *SMOKE, "--episodes", "1", "--trials", "1"]
+    assert cli(*args, "-o", str(tmp_path / "a.mcap"), "--workers", "2").returncode == 0
+    refused = cli(*args, "--policy-arg", "refuse=true", "-o", str(tmp_path / "b.mcap"))
+    assert "refuses suite 'smoke': not this suite" in one_line_error(refused)
 
 
 # 5. Errors are visible: a summary of the distinct messages; all-error runs exit 3.

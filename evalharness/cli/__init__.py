@@ -99,6 +99,14 @@ def resume_command(argv: Sequence[str], prog_name: str = "evalharness") -> str:
     return shlex.join([prog_name, *args])
 
 
+def _traceback_if_debug() -> None:
+    """--debug: the traceback on stderr, before the one-line error; the exit code stays."""
+    if _DEBUG["on"]:
+        import traceback
+
+        traceback.print_exc()
+
+
 def _raise_interrupt(signum: int, frame: object) -> None:
     raise KeyboardInterrupt
 
@@ -130,21 +138,18 @@ def run_guarded(command: click.Command, argv: Sequence[str], prog_name: str) -> 
         click.echo(f"error: {exc.format_message()}{where}", err=True)
         return 2
     except EvalHarnessError as exc:
-        if _DEBUG["on"]:
-            raise
+        _traceback_if_debug()
         for line in getattr(exc, "details", ()):
             click.echo(line, err=True)
         click.echo(f"error: {exc}", err=True)
         return exc.exit_code
     except OSError as exc:  # the environment, not the input: a full disk, a vanished file
-        if _DEBUG["on"]:
-            raise
+        _traceback_if_debug()
         where = f"{exc.filename}: " if exc.filename else ""
         click.echo(f"error: {where}{exc.strerror or exc}", err=True)
         return 2
     except Exception as exc:
-        if _DEBUG["on"]:
-            raise
+        _traceback_if_debug()
         click.echo(
             f"internal error (a bug in evalharness {__version__}; please report it with the"
             f" output of --debug): {type(exc).__name__}: {exc}",

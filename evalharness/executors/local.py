@@ -89,10 +89,12 @@ def worker_main(conn: Connection, spec: WorkerSpec) -> None:
                 env.close()
             except Exception:  # closing is best effort
                 pass
-        try:
-            policy.close()
-        except Exception:
-            pass
+        close = getattr(policy, "close", None)  # optional in the contract
+        if callable(close):
+            try:
+                close()
+            except Exception:
+                pass
 
 
 class _Worker:
