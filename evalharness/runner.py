@@ -19,7 +19,7 @@ from evalharness import SCHEMA_VERSION, __version__
 from evalharness.errors import EvalHarnessError, RunFailed, RunInterrupted
 from evalharness.executors.local import LocalExecutor, WorkerSpec
 from evalharness.outputs import ensure_dir
-from evalharness.policies.loader import policy_identity, policy_modules
+from evalharness.policies.loader import close_quietly, policy_identity, policy_modules
 from evalharness.record.reader import Run, read_run
 from evalharness.record.reader import trial_key_string as key_string_of
 from evalharness.record.schema import SEQUENTIAL_METADATA
@@ -257,16 +257,6 @@ def _without(run: Run, keys: set[str]) -> Run:
         log_times=tuple(t for _, t in kept),
         trials=frame.reset_index(drop=True),
     )
-
-
-def close_quietly(policy: Any) -> None:
-    """Call the policy's optional close(); a failure there never masks the first error."""
-    close = getattr(policy, "close", None)
-    if callable(close):
-        try:
-            close()
-        except Exception:
-            pass
 
 
 def _check_policy(policy: Any, cfg: RunConfig) -> None:

@@ -90,7 +90,12 @@ def serve(
     import secrets
 
     from evalharness.errors import EvalHarnessError
-    from evalharness.policies.loader import build_policy, parse_policy_args, policy_identity
+    from evalharness.policies.loader import (
+        build_policy,
+        close_quietly,
+        parse_policy_args,
+        policy_identity,
+    )
     from evalharness.service.local import TOKEN_ENV
     from evalharness.service.server import PolicyServer
 
@@ -141,7 +146,7 @@ def serve(
     finally:
         if stats_file is not None:
             stats_file.write_text(json.dumps(server.stats.to_json()))
-        policy.close()
+        close_quietly(policy)
 
 
 async def _watch_parent(pid: int) -> None:

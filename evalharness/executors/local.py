@@ -47,7 +47,7 @@ def worker_main(conn: Connection, spec: WorkerSpec) -> None:
     # then kills its workers; a worker must not die first and be recorded as a crash.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    from evalharness.policies.loader import build_policy
+    from evalharness.policies.loader import build_policy, close_quietly
     from evalharness.suites import load_adapter
 
     try:
@@ -89,12 +89,7 @@ def worker_main(conn: Connection, spec: WorkerSpec) -> None:
                 env.close()
             except Exception:  # closing is best effort
                 pass
-        close = getattr(policy, "close", None)  # optional in the contract
-        if callable(close):
-            try:
-                close()
-            except Exception:
-                pass
+        close_quietly(policy)
 
 
 class _Worker:

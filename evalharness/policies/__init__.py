@@ -3,7 +3,7 @@
 A policy plugin is a callable ``factory(checkpoint: str | None, **args) -> Policy`` (a class or a
 function). The harness builds one policy per worker process and reuses it across trials; it calls
 ``reset(ctx)`` at the start of every trial, then ``act(obs)`` until the trial ends, then
-``close()`` once when the worker shuts down.
+``close()`` (optional) once when the worker shuts down.
 
 Randomness: a policy must take all of its randomness from ``ctx.noise`` (a fresh
 ``numpy.random.Generator`` per trial), or seed its own torch/jax generator from

@@ -278,6 +278,16 @@ def parse_policy_args(pairs: tuple[str, ...] | list[str]) -> dict[str, Any]:
     return args
 
 
+def close_quietly(policy: Any) -> None:
+    """Call the policy's optional close(); a failure there never masks an earlier error."""
+    close = getattr(policy, "close", None)
+    if callable(close):
+        try:
+            close()
+        except Exception:
+            pass
+
+
 def policy_identity(
     spec: str, checkpoint: str | None, args: Mapping[str, Any] | None
 ) -> dict[str, Any]:

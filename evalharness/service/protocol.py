@@ -45,7 +45,6 @@ from evalharness.seeding import generator
 
 PROTOCOL_VERSION = 1
 DEFAULT_MAX_MESSAGE = 64 << 20  # bytes; camera images fit, a runaway frame does not
-REQUESTS = ("hello", "validate", "reset", "act", "end", "stats")
 _NUMERIC_KINDS = frozenset("biuf?")
 
 

@@ -127,9 +127,6 @@ def min_discordant(
     raise ValueError(f"no number of discordant pairs up to {limit} reaches p < {alpha}")
 
 
-ALTERNATIVES = ("two-sided", "greater", "less")
-
-
 def mcnemar_one_sided(
     b: int, c: int, alternative: str, method: str = "auto", threshold: int = DEFAULT_THRESHOLD
 ) -> McNemarResult:
