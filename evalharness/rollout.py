@@ -106,9 +106,15 @@ def _actions(raw: Any, action_dim: int) -> np.ndarray:
     return chunk
 
 
-def run_trial(trial: Trial, env: TaskEnv, policy: Any, adapter: str) -> TrialRecord:
+def run_trial(
+    trial: Trial, env: TaskEnv, policy: Any, adapter: str, observer: Any = None
+) -> TrialRecord:
     """Run one trial to success or horizon. Exceptions from the env or the policy become an
-    ``error`` record carrying the exception text; they never propagate."""
+    ``error`` record carrying the exception text; they never propagate.
+
+    observer (replay): ``observer.reset(obs)`` after the reset and ``observer.step(steps,
+    action, result)`` after every env step; it only reads, so the trial is the same with or
+    without it."""
     start = time.perf_counter()
     steps = 0
     success = False
@@ -118,11 +124,15 @@ def run_trial(trial: Trial, env: TaskEnv, policy: Any, adapter: str) -> TrialRec
     try:
         obs = env.reset(trial)
         policy.reset(make_context(trial, env, adapter))
+        if observer is not None:
+            observer.reset(obs)
         action_dim = env.action_low.shape[0]
         while steps < trial.horizon and not success:
             for action in _actions(policy.act(obs), action_dim):
                 result = env.step(action)
                 steps += 1
+                if observer is not None:
+                    observer.step(steps, action, result)
                 obs = result.obs
                 success = result.success
                 if pending:

@@ -245,16 +245,10 @@ def _previous(cfg: RunConfig, info: dict[str, Any]) -> Run | None:
 
 def _without(run: Run, keys: set[str]) -> Run:
     """`run` without the trials whose key is in `keys` (the ones --retry-errors runs again)."""
-    kept = [
-        (m, t)
-        for m, t in zip(run.records, run.log_times, strict=True)
-        if key_string_of(m) not in keys
-    ]
     frame = run.trials[~run.trials["key"].isin(keys)] if len(run.trials) else run.trials
     return replace(
         run,
-        records=tuple(m for m, _ in kept),
-        log_times=tuple(t for _, t in kept),
+        records=tuple(m for m in run.records if key_string_of(m) not in keys),
         trials=frame.reset_index(drop=True),
     )
 
@@ -395,7 +389,6 @@ def execute(
     RunInterrupted on Ctrl-C / SIGTERM; the run file is closed validly in both cases."""
     prepared = run if isinstance(run, PreparedRun) else prepare(run)
     cfg, trials = prepared.cfg, prepared.trials
-    log_times = {t.key: t.log_time for t in trials}
     records: list[TrialRecord] = []
     errors = 0
     monitor = prepared.monitor
@@ -406,7 +399,7 @@ def execute(
 
         def record(rec: TrialRecord) -> None:
             nonlocal errors
-            writer.write(rec, log_times[rec.key])
+            writer.write(rec)
             records.append(rec)
             if on_record is not None:
                 on_record(rec)

@@ -78,14 +78,6 @@ class Trial:
     instruction: str | None = None
     repeat: int = 0
 
-    @property
-    def log_time(self) -> int:
-        """Deterministic MCAP log time (ns) derived from the key alone, never the wall clock."""
-        k = self.key
-        return ((self.task_index * 1_000_000 + k.episode) * 1_000_000 + k.trial) * 1_000 + (
-            self.repeat
-        )
-
 
 @dataclass(frozen=True, slots=True)
 class TaskSpec:

@@ -55,7 +55,9 @@ def write_run(
         "started_at": "t",
         **(info_extra or {}),
     }
-    writer = RunWriter(path, info, sc.source_text, sc.manifest())
+    writer = RunWriter(
+        path, info, sc.source_text, sc.manifest(), schema_version=info["schema_version"]
+    )
     records = []
     for trial in sc.trials():
         success, status = outcome(trial)
@@ -71,7 +73,7 @@ def write_run(
             duration_s=0.01,
             error=None if status == "ok" else "boom",
         )
-        writer.write(rec, trial.log_time)
+        writer.write(rec)
         records.append(rec)
     if close:
         writer.close()

@@ -137,11 +137,11 @@ def test_unwritable_output_path(recorded, tmp_path, cli):
 def test_bad_run_files(command, tmp_path, cli, recorded):
     scenario, good = recorded
     future = tmp_path / "future.mcap"
-    write_run(future, lambda t: (True, "ok"), info_extra={"schema_version": 2})
+    write_run(future, lambda t: (True, "ok"), info_extra={"schema_version": 99})
     notmcap = tmp_path / "notes.mcap"
     notmcap.write_text("these are my notes\n")
     for bad, message in (
-        (future, "unsupported run-file schema version 2"),
+        (future, "unsupported run-file schema version 99"),
         (notmcap, "is not an MCAP file"),
     ):
         before = bad.read_bytes()

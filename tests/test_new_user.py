@@ -319,6 +319,15 @@ def _bad_invocations(tmp_path):
         ],
         "suites": [["suites", "--tasks", "nope"], ["suites", "--bogus"]],
         "policies": [["policies", "extra"]],
+        "replay": [
+            ["replay", str(good), "-o", str(tmp_path / "r.mcap")],
+            ["replay", str(good), "--all", "--failures", "-o", str(tmp_path / "r.mcap")],
+            ["replay", str(good), "--trial", "smoke/nope/0/0", "-o", str(tmp_path / "r.mcap")],
+            ["replay", str(tmp_path / "missing.mcap"), "--all", "-o", str(tmp_path / "r.mcap")],
+            ["replay", str(good), "--all", "-o", str(good)],
+            ["replay", str(good), "--all", "-o", str(tmp_path / "r.mcap"), "--cameras", ","],
+            ["replay", str(good), "--all"],
+        ],
         "serve": [
             ["serve", "--policy", "plugin:oracle", "--port", "0", "--host", "0.0.0.0"],
             ["serve", "--policy", "plugin:nope", "--port", "0"],

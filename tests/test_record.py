@@ -36,16 +36,21 @@ def test_roundtrip(tmp_path):
     assert 'name = "synthetic"' in run.scenario_text
 
 
-def test_log_times_come_from_the_key(tmp_path):
+def test_log_times_are_the_plan_index_in_seconds(tmp_path):
+    """A readable, deterministic timeline: trial i of the plan (tasks, episodes, trials in file
+    order; 2 tasks x 3 episodes x 4 trials here) is logged at i seconds."""
     from mcap.reader import make_reader
 
     path = tmp_path / "run.mcap"
     write_run(path, outcome)
     with open(path, "rb") as fh:
         times = [
-            (m.log_time, json.loads(m.data)["key"]["trial"])
-            for _, _, m in make_reader(fh).iter_messages()
+            (m.log_time, json.loads(m.data)["key"]) for _, _, m in make_reader(fh).iter_messages()
         ]
+    tasks = ["reach-v3", "push-v3"]
+    for log_time, key in times:
+        index = tasks.index(key["task"]) * 12 + key["episode"] * 4 + key["trial"]
+        assert log_time == index * 1_000_000_000
     assert len({t for t, _ in times}) == 24
     second = tmp_path / "again.mcap"
     write_run(second, outcome)

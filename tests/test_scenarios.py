@@ -30,7 +30,6 @@ def test_parse_and_plan():
         "demo/reach-v3/1/0",
     ]
     assert {t.horizon for t in trials if t.key.task == "push-v3"} == {80}
-    assert len({t.log_time for t in trials}) == len(trials)
 
 
 @pytest.mark.parametrize(

@@ -31,6 +31,7 @@ _MEANINGS = {
     2: "bad input or usage (unknown suite, malformed file, runs that cannot be paired)",
     3: "no usable result: stopped by --max-errors, or every trial ended in error/timeout"
     " (the run file is valid; --resume continues it)",
+    4: "replay did not reproduce a recorded outcome (each difference is listed)",
     130: "interrupted (Ctrl-C / SIGTERM; the run file is valid; the resume command is printed)",
     INTERNAL_ERROR: "internal error (a bug; --debug shows the traceback)",
 }
@@ -50,6 +51,7 @@ _COMMANDS = {
     "plan": ("evalharness.cli.plan:plan", "Pairs needed to detect a difference (power)."),
     "sweep": ("evalharness.cli.studies:sweep", "Scan checkpoints; confirm the best on new seeds."),
     "variance": ("evalharness.cli.studies:variance", "Spread of success over repeated runs."),
+    "replay": ("evalharness.cli.replay:replay", "Re-run recorded trials; record every step."),
     "serve": ("evalharness.cli.serve:serve", "Serve one policy to simulator workers (network)."),
     "train": ("evalharness.cli.train:train", "Train a reference learned policy (needs torch)."),
     "suites": ("evalharness.cli.listing:suites", "List built-in suites, adapters and tasks."),

@@ -53,10 +53,10 @@ def compare(
     from evalharness.record.reader import read_run
     from evalharness.report.compare import render_report
 
-    base = read_run(baseline)
+    base = read_run(baseline, records=False)
     report = compare_runs(
         base,
-        [read_run(p) for p in others],
+        [read_run(p, records=False) for p in others],
         allow_partial,
         errors,
         method,

@@ -113,7 +113,7 @@ def gate(
         raise EvalHarnessError(
             "gate takes two run files: BASELINE CANDIDATE (or --baseline A --candidate B)"
         )
-    base, cand = read_run(given[0]), read_run(given[1])
+    base, cand = read_run(given[0], records=False), read_run(given[1], records=False)
     report = compare_runs(
         base, [cand], allow_partial, errors, method, threshold, alpha, labels, inference
     )

@@ -20,10 +20,15 @@ from evalharness.cli import exit_codes
     metavar="OUT",
     help="Write a valid copy holding every recoverable trial to OUT (its directory is created).",
 )
-def inspect_cmd(path: Path, as_json: bool, repair: Path | None) -> None:
+@click.option(
+    "--check",
+    is_flag=True,
+    help="Exit 2 unless the file was closed cleanly and nothing in it is damaged.",
+)
+def inspect_cmd(path: Path, as_json: bool, repair: Path | None, check: bool) -> None:
     """Show a run file: how it was made (policy, checkpoint, suite, seeds, versions), whether
-    it was closed cleanly and holds every planned trial, its per-task results and a summary of
-    its errors."""
+    it was closed cleanly, is intact and holds every planned trial, its per-task results and a
+    summary of its errors. Every CRC is verified; damaged trials are counted, never guessed."""
     from evalharness.errors import EvalHarnessError
     from evalharness.outputs import ensure_dir
     from evalharness.record.reader import read_run
@@ -37,7 +42,13 @@ def inspect_cmd(path: Path, as_json: bool, repair: Path | None) -> None:
             raise EvalHarnessError(f"{repair} already exists; choose another output path")
         ensure_dir(repair.parent)
         copy_run(run, repair).close()
-        click.echo(f"wrote {repair}: {len(run.records)} trials recovered from {path}")
+        lost = f", lost {run.damaged} (unreadable)" if run.damaged else ""
+        click.echo(f"wrote {repair}: kept {len(run.records)} trials{lost} from {path}")
+        if run.damaged or run.missing:
+            click.echo(
+                f"{run.missing + run.damaged} planned trials are not in the copy:"
+                " rerun its command with --out set to the copy and --resume to record them"
+            )
         return
     if as_json:
         click.echo(
@@ -48,6 +59,7 @@ def inspect_cmd(path: Path, as_json: bool, repair: Path | None) -> None:
                     "planned": run.planned,
                     "missing": run.missing,
                     "problem": run.problem,
+                    "damaged": run.damaged,
                     "trials": list(run.records),
                 },
                 indent=2,
@@ -57,7 +69,9 @@ def inspect_cmd(path: Path, as_json: bool, repair: Path | None) -> None:
     info = run.info
     pol, suite = info["policy"], info["suite"]
     hint = ""
-    if not run.complete:
+    if run.damaged:
+        hint = f" (`--repair OUT` writes a valid copy of the {len(run.records)} readable trials)"
+    elif not run.complete:
         hint = " (all recoverable; `--repair OUT` writes a valid copy)"
     elif run.missing and run.sequential is None:
         hint = " (rerun the command with --resume to record the missing ones)"
@@ -84,3 +98,5 @@ def inspect_cmd(path: Path, as_json: bool, repair: Path | None) -> None:
         click.echo(render_summary(summarize(frame_outcomes(run.trials), suite.get("tasks", []))))
         for line in format_error_groups(error_groups(run.records)):
             click.echo(line)
+    if check and not run.complete:
+        raise EvalHarnessError(f"{path}: {run.state()}")

@@ -148,7 +148,7 @@ def _pilot_effect(pilot: tuple[Path, Path]) -> tuple[Any, dict[str, float]]:
     from evalharness.record.reader import read_run
     from evalharness.stats.design import effect_from_pilot
 
-    a, b = read_run(pilot[0]), read_run(pilot[1])
+    a, b = read_run(pilot[0], records=False), read_run(pilot[1], records=False)
     frame = pair_runs(a, b, allow_partial=True).frame
     frame_a = frame.rename(columns={"success_base": "success"})[
         ["key", "task", "episode", "success"]

@@ -1,53 +1,50 @@
-"""Reading run files, including truncated ones.
+"""Reading run files, including truncated and damaged ones.
 
-The reader walks the file with MCAP's non-seeking stream reader, in file order, validating chunk
-CRCs. It stops at the first record it cannot trust (a truncated tail, a CRC mismatch, garbage)
-and returns every trial before it: a damaged file yields fewer trials, never a wrong one.
+A file closed cleanly is read through its summary: the chunk index locates every trial's chunk,
+so a damaged chunk costs that trial only, and the summary's message count and the contiguous
+``sequence`` numbers say how many trials are unreadable. A file without a valid footer (killed
+mid-run, truncated) is walked record by record in file order; a damaged chunk is skipped when
+the records after it can still be found. Every CRC is checked: chunks, attachments, the
+summary and (version 2) the data section. A damaged file yields fewer trials, never a wrong one,
+and says how many it lost (`Run.damaged`).
+
+Reading only the trial table (``records=False``, what `compare` and `gate` need) of a closed
+version-2 file uses its columnar ``trials.npz`` attachment once the data section CRC has
+verified every byte of the file's data: two files of 10^6 trials are compared in seconds.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import mmap
+import os
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
 import pandas as pd
-from mcap.exceptions import InvalidMagic
-from mcap.records import Attachment, Channel, Footer, Header, Message, Metadata
-from mcap.stream_reader import StreamReader
-from mcap.writer import MCAP0_MAGIC
 
-from evalharness import SCHEMA_VERSION
 from evalharness.errors import EvalHarnessError
+from evalharness.record import mcapio
+from evalharness.record.columns import BASE_COLUMNS, Columns, frame_from_npz
+from evalharness.record.mcapio import Damaged
 from evalharness.record.schema import (
     MANIFEST_ATTACHMENT,
     PROFILE,
+    READABLE_VERSIONS,
     RUN_METADATA,
     SCENARIO_ATTACHMENT,
     SEQUENTIAL_METADATA,
     TRIAL_TOPIC,
+    TRIALS_ATTACHMENT,
     check_trial,
+    decode_trial,
 )
 from evalharness.scenarios import TrialKey, key_string, manifest_digest
 
-BASE_COLUMNS = [
-    "key",
-    "suite",
-    "task",
-    "episode",
-    "trial",
-    "repeat",
-    "scene_seed",
-    "noise_seed",
-    "status",
-    "success",
-    "steps",
-    "duration_s",
-    "error",
-]
+__all__ = ["BASE_COLUMNS", "Run", "read_run", "trial_key_string", "trials_frame"]
 
 
 @dataclass(frozen=True)
@@ -57,8 +54,13 @@ class Run:
     info: the run metadata (policy, checkpoint, suite, seeds, versions, ...).
     trials: one row per recorded trial, columns BASE_COLUMNS + ``stage.<name>`` +
         ``metric.<name>``; ``key`` is the string "suite/task/episode/trial".
-    complete: the file ended with a valid MCAP footer (the run was closed cleanly).
-    problem: why reading stopped early (truncation, corruption), or None.
+    complete: the file was closed cleanly (valid footer and summary) and nothing in it is
+        damaged.
+    problem: what is wrong with the file (truncation, corruption), or None.
+    damaged: trials the file holds but that cannot be read (a damaged chunk, a gap in the
+        ``sequence`` numbers, fewer trials than the summary counts). Trials never written (an
+        interrupted run) are `missing`, not damaged.
+    records: the decoded trials in file order (empty when read with ``records=False``).
     """
 
     path: Path
@@ -69,7 +71,7 @@ class Run:
     complete: bool = True
     problem: str | None = None
     records: tuple[dict[str, Any], ...] = ()
-    log_times: tuple[int, ...] = ()
+    damaged: int = 0
     name: str | None = None  # the label reports use (compare --label); default: the file stem
     sequential: dict[str, Any] | None = None  # a sequential run's decision (when it stopped)
 
@@ -79,7 +81,10 @@ class Run:
 
     @property
     def planned(self) -> int:
-        """Trials the run's scenario plans (its manifest)."""
+        """Trials the run's scenario plans (its manifest); for a replay file, the trials chosen
+        to replay."""
+        if "replay" in self.info:
+            return int(self.info["replay"]["trials"])
         return int(self.info["suite"].get("n_trials", len(self.trials)))
 
     @property
@@ -90,6 +95,8 @@ class Run:
     def state(self) -> str:
         """How complete the file is, in words: closed cleanly or not, all trials or not."""
         recorded = f"{len(self.trials)} recorded of {self.planned} planned trials"
+        if self.damaged:
+            return f"DAMAGED: {self.damaged} trials unreadable ({self.problem}): {recorded}"
         if not self.complete:
             return f"INCOMPLETE FILE ({self.problem or 'no footer'}): {recorded}"
         if self.sequential is not None:
@@ -115,17 +122,20 @@ def _decode_info(metadata: dict[str, str], where: str) -> dict[str, Any]:
         raise EvalHarnessError(f"{where}: run metadata is corrupted (digest mismatch)")
     info: dict[str, Any] = json.loads(text)
     version = info.get("schema_version")
-    if version != SCHEMA_VERSION:
+    if version not in READABLE_VERSIONS:
         raise EvalHarnessError(
             f"{where}: unsupported run-file schema version {version!r}"
-            f" (this evalharness reads version {SCHEMA_VERSION})"
+            f" (this evalharness reads versions {', '.join(map(str, READABLE_VERSIONS))})"
         )
     return info
 
 
-def read_run(path: str | Path) -> Run:
-    """Read a run file (complete or truncated). Raises EvalHarnessError if it is not a run file
-    of a supported schema version."""
+def read_run(path: str | Path, *, records: bool = True) -> Run:
+    """Read a run file (complete, truncated or damaged). Raises EvalHarnessError if it is not a
+    run file of a supported schema version.
+
+    records=False skips decoding `Run.records` (only `Run.trials` is needed, e.g. to compare):
+    a closed version-2 file is then read from its columnar trial table."""
     path = Path(path)
     where = str(path)
     try:
@@ -133,75 +143,266 @@ def read_run(path: str | Path) -> Run:
     except OSError as exc:
         raise EvalHarnessError(f"cannot open run file {where}: {exc.strerror}") from None
     with fh:
-        if fh.read(len(MCAP0_MAGIC)) != MCAP0_MAGIC:
+        size = os.fstat(fh.fileno()).st_size
+        if fh.read(len(mcapio.MAGIC)) != mcapio.MAGIC:
             raise EvalHarnessError(f"{where} is not an MCAP file")
-        fh.seek(0)
-        return _read(fh, path, where)
+        return _Reading(fh, size, path, where).run(records)
 
 
-def _read(fh: Any, path: Path, where: str) -> Run:
-    info: dict[str, Any] | None = None
-    attachments: dict[str, bytes] = {}
-    trial_channels: set[int] = set()
-    records: list[dict[str, Any]] = []
-    log_times: list[int] = []
-    seen: set[str] = set()
-    complete, problem = False, None
-    sequential: dict[str, Any] | None = None
-    reader = StreamReader(fh, validate_crcs=True, record_size_limit=64 << 20)
-    try:
-        for index, record in enumerate(reader.records):
-            if index == 0:
-                if not isinstance(record, Header) or record.profile != PROFILE:
-                    raise EvalHarnessError(
-                        f"{where} is an MCAP file but not an evalharness run file (wrong profile)"
-                    )
-            elif index == 1 and not isinstance(record, Metadata):
-                raise EvalHarnessError(f"{where}: run metadata missing")
-            if isinstance(record, Metadata) and record.name == RUN_METADATA:
-                info = _decode_info(record.metadata, where)
-            elif isinstance(record, Metadata) and record.name == SEQUENTIAL_METADATA:
-                sequential = _decode_metadata(record.metadata, where)
-            elif isinstance(record, Attachment):
-                attachments[record.name] = bytes(record.data)
-            elif isinstance(record, Channel) and record.topic == TRIAL_TOPIC:
-                trial_channels.add(record.id)
-            elif isinstance(record, Message) and record.channel_id in trial_channels:
-                data = json.loads(record.data)
-                issue = check_trial(data)
-                if issue is not None:
-                    problem = f"invalid trial message ({issue}); stopped reading there"
-                    break
-                key = trial_key_string(data)
-                if key in seen:
-                    problem = f"duplicate trial {key}; stopped reading there"
-                    break
-                seen.add(key)
-                records.append(data)
-                log_times.append(record.log_time)
-            elif isinstance(record, Footer):
-                complete = True
-    except InvalidMagic:
-        raise EvalHarnessError(f"{where} is not an MCAP file") from None
-    except EvalHarnessError:
-        raise
-    except Exception as exc:  # truncation or corruption: keep what was read before it
-        problem = f"file is truncated or damaged after {len(records)} trials ({type(exc).__name__})"
-    if info is None:
-        raise EvalHarnessError(f"{where}: no readable run metadata (not a run file, or damaged)")
-    scenario_text, manifest = _checked_attachments(attachments, info, where)
-    return Run(
-        path=path,
-        info=info,
-        trials=trials_frame(records),
-        scenario_text=scenario_text,
-        manifest=manifest,
-        complete=complete and problem is None,
-        problem=problem,
-        records=tuple(records),
-        log_times=tuple(log_times),
-        sequential=sequential,
-    )
+class _Reading:
+    """The state of reading one file."""
+
+    def __init__(self, fh: IO[bytes], size: int, path: Path, where: str) -> None:
+        self.fh, self.size, self.path, self.where = fh, size, path, where
+        self.info: dict[str, Any] | None = None
+        self.sequential: dict[str, Any] | None = None
+        self.attachments: dict[str, bytes] = {}
+        self.trial_channels: set[int] = set()
+        self.records: list[dict[str, Any]] = []
+        self.columns = Columns()
+        self.sequences: list[int] = []
+        self.seen: set[str] = set()
+        self.problems: list[str] = []
+        self.lost = 0  # trials known lost in damaged chunks
+        self.version = 1
+
+    def run(self, want_records: bool) -> Run:
+        footer = mcapio.read_footer(self.fh, self.size)
+        summary = None
+        if footer is not None:
+            try:
+                summary = mcapio.read_summary(self.fh, footer)
+            except Damaged as exc:
+                self.problems.append(f"summary unreadable ({exc}); read in file order")
+        with mmap.mmap(self.fh.fileno(), 0, access=mmap.ACCESS_READ) as buf:
+            self._header(buf)
+            if footer is not None and summary is not None and summary.chunks is not None:
+                closed = True
+                frame = self._indexed(buf, footer, summary, want_records)
+            else:
+                closed = footer is not None and summary is not None
+                frame = None
+                self._stream(buf)
+        if self.info is None:
+            raise EvalHarnessError(
+                f"{self.where}: no readable run metadata (not a run file, or damaged)"
+            )
+        scenario_text, manifest = _checked_attachments(self.attachments, self.info, self.where)
+        damaged = self.lost
+        if self.sequences:
+            gaps = max(self.sequences) + 1 - len(set(self.sequences))
+            damaged = max(damaged, gaps)
+        if frame is None:
+            expected = self._expected
+            if expected is not None:
+                damaged = max(damaged, expected - len(self.columns.ints["steps"]))
+            frame = self.columns.frame()
+        if damaged and not any("unreadable" in p for p in self.problems):
+            self.problems.append(f"{damaged} trials unreadable")
+        counts: dict[str, int] = {}
+        for p in self.problems:
+            counts[p] = counts.get(p, 0) + 1
+        problem = "; ".join(p if n == 1 else f"{p} (x{n})" for p, n in counts.items()) or None
+        return Run(
+            path=self.path,
+            info=self.info,
+            trials=frame,
+            scenario_text=scenario_text,
+            manifest=manifest,
+            complete=closed and problem is None and not damaged,
+            problem=problem,
+            records=tuple(self.records) if want_records else (),
+            damaged=damaged,
+            sequential=self.sequential,
+        )
+
+    _expected: int | None = None
+
+    # -- the pieces of a file ------------------------------------------------------------------
+
+    def _header(self, buf: Any) -> None:
+        try:
+            body, end = mcapio.record_at(buf, len(mcapio.MAGIC), mcapio.OP_HEADER, self.size)
+            profile = mcapio.parse_header(buf, body, end)
+        except Damaged:
+            raise EvalHarnessError(f"{self.where}: damaged MCAP header") from None
+        if profile != PROFILE:
+            raise EvalHarnessError(
+                f"{self.where} is an MCAP file but not an evalharness run file (wrong profile)"
+            )
+        self.header_end = end
+
+    def _metadata(self, buf: Any, start: int, end: int) -> None:
+        name, values = mcapio.parse_metadata(buf, start, end)
+        if name == RUN_METADATA:
+            self.info = _decode_info(values, self.where)
+            self.version = int(self.info["schema_version"])
+        elif name == SEQUENTIAL_METADATA:
+            self.sequential = _decode_metadata(values, self.where)
+
+    def _attachment(self, buf: Any, start: int, end: int) -> None:
+        try:
+            name, data = mcapio.parse_attachment(buf, start, end)
+        except Damaged as exc:
+            self.problems.append(str(exc))
+            return
+        self.attachments[name] = data
+
+    def _message(self, message: mcapio.Message) -> bool:
+        """Decode and keep one trial message; False if it is invalid (counted as damaged)."""
+        if message.channel_id not in self.trial_channels:
+            return True
+        try:
+            data = decode_trial(json.loads(message.data), self.version)
+        except ValueError as exc:
+            self.problems.append(f"invalid trial message ({exc})")
+            return False
+        issue = check_trial(data)
+        if issue is not None:
+            self.problems.append(f"invalid trial message ({issue})")
+            return False
+        key = trial_key_string(data)
+        if key in self.seen:
+            self.problems.append(f"duplicate trial {key} (the copy is ignored)")
+            return True
+        self.seen.add(key)
+        self.records.append(data)
+        self.columns.add(data)
+        self.sequences.append(message.sequence)
+        return True
+
+    def _chunk(self, buf: Any, start: int, end: int, check_crc: bool = True) -> int:
+        """Read the trials of one chunk body; returns the messages it held that were invalid."""
+        first, last = mcapio.chunk_records(buf, start, end, check_crc)
+        inner = list(mcapio.records(buf, first, last))  # all or nothing: Damaged propagates
+        bad = 0
+        for _, opcode, body, body_end in inner:
+            if opcode == mcapio.OP_CHANNEL:
+                channel_id, topic = mcapio.parse_channel(buf, body, body_end)
+                if topic == TRIAL_TOPIC:
+                    self.trial_channels.add(channel_id)
+            elif opcode == mcapio.OP_MESSAGE:
+                bad += not self._message(mcapio.parse_message(buf, body, body_end))
+        return bad
+
+    # -- a closed file: through the summary ----------------------------------------------------
+
+    def _indexed(
+        self, buf: Any, footer: mcapio.Footer, summary: mcapio.Summary, want_records: bool
+    ) -> pd.DataFrame | None:
+        self.trial_channels = {i for i, topic in summary.channels.items() if topic == TRIAL_TOPIC}
+        self._expected = sum(summary.message_counts.get(i, 0) for i in self.trial_channels)
+        limit = footer.summary_start
+        for offset, length, name in summary.metadata:
+            try:
+                body, end = mcapio.record_at(buf, offset, mcapio.OP_METADATA, limit)
+                if offset + length > limit:
+                    raise Damaged("metadata runs past the data section")
+                self._metadata(buf, body, end)
+            except Damaged as exc:
+                if name == RUN_METADATA:
+                    raise EvalHarnessError(f"{self.where}: run metadata damaged ({exc})") from None
+                self.problems.append(f"metadata {name!r} damaged ({exc})")
+        for offset, _, name in summary.attachments:
+            try:
+                body, end = mcapio.record_at(buf, offset, mcapio.OP_ATTACHMENT, limit)
+            except Damaged as exc:
+                self.problems.append(f"attachment {name!r} damaged ({exc})")
+                continue
+            self._attachment(buf, body, end)
+        data_ok = mcapio.data_section_crc_ok(self.fh, footer)
+        if data_ok is False:
+            self.problems.append("data section CRC mismatch")
+        table = self.attachments.get(TRIALS_ATTACHMENT)
+        if not want_records and data_ok and table is not None:
+            try:
+                frame, n = frame_from_npz(table)
+            except ValueError as exc:
+                self.problems.append(str(exc))
+            else:
+                if n == self._expected:
+                    return frame
+                self.problems.append("trial table disagrees with the summary's message count")
+        chunks: list[tuple[int, ...]] = []
+        if summary.chunks is not None:
+            chunks = sorted(map(tuple, summary.chunks.tolist()))
+        for offset, length, index_offset, index_length in chunks:
+            try:
+                body, end = mcapio.record_at(buf, offset, mcapio.OP_CHUNK, limit)
+                if end != offset + length:
+                    raise Damaged("chunk length differs from its index")
+                self.lost += self._chunk(buf, body, end, check_crc=not data_ok)
+            except Damaged as exc:
+                self.problems.append(f"chunk at offset {offset} unreadable ({exc})")
+                self.lost += self._count_lost(buf, index_offset, index_length, limit)
+        return None
+
+    def _count_lost(self, buf: Any, offset: int, length: int, limit: int) -> int:
+        """Trial messages of a damaged chunk, from its message index (1 if that is gone too:
+        a run file's chunk holds one trial)."""
+        try:
+            body, end = mcapio.record_at(buf, offset, mcapio.OP_MESSAGE_INDEX, limit)
+            return mcapio.message_index_count(buf, body, end)
+        except (Damaged, OverflowError):
+            return 1
+
+    # -- a file without a valid summary: in file order -----------------------------------------
+
+    def _stream(self, buf: Any) -> None:
+        pos = self.header_end
+        size = self.size
+        expect_index_for_damaged = False
+        while pos < size:
+            if pos + 9 > size:
+                self.problems.append(f"file is truncated after {len(self.records)} trials")
+                return
+            try:
+                body, end = _record_bounds(buf, pos, size)
+            except Damaged:
+                if buf[pos : pos + len(mcapio.MAGIC)] == mcapio.MAGIC and pos + 8 == size:
+                    return
+                self.problems.append(
+                    f"file is truncated or damaged after {len(self.records)} trials"
+                )
+                return
+            opcode = buf[pos]
+            try:
+                if opcode == mcapio.OP_CHUNK:
+                    expect_index_for_damaged = False
+                    self.lost += self._chunk(buf, body, end)
+                elif opcode == mcapio.OP_MESSAGE_INDEX and expect_index_for_damaged:
+                    self.lost += mcapio.message_index_count(buf, body, end) - 1
+                    expect_index_for_damaged = False
+                elif opcode == mcapio.OP_MESSAGE:
+                    if not self._message(mcapio.parse_message(buf, body, end)):
+                        self.lost += 1
+                elif opcode == mcapio.OP_CHANNEL:
+                    channel_id, topic = mcapio.parse_channel(buf, body, end)
+                    if topic == TRIAL_TOPIC:
+                        self.trial_channels.add(channel_id)
+                elif opcode == mcapio.OP_METADATA:
+                    self._metadata(buf, body, end)
+                elif opcode == mcapio.OP_ATTACHMENT:
+                    self._attachment(buf, body, end)
+                elif opcode == mcapio.OP_DATA_END:
+                    return  # the summary that follows was unreadable
+                elif opcode not in mcapio.KNOWN_OPCODES:
+                    self.problems.append(f"unknown record (opcode 0x{opcode:02x}) at offset {pos}")
+            except Damaged as exc:
+                if opcode == mcapio.OP_CHUNK:  # skip it; its message index tells the loss
+                    self.problems.append(f"chunk at offset {pos} unreadable ({exc})")
+                    self.lost += 1
+                    expect_index_for_damaged = True
+                else:
+                    self.problems.append(f"record at offset {pos} unreadable ({exc})")
+            pos = end
+
+
+def _record_bounds(buf: Any, pos: int, size: int) -> tuple[int, int]:
+    length = int.from_bytes(buf[pos + 1 : pos + 9], "little")
+    if pos + 9 + length > size:
+        raise Damaged("record runs past the end of the file")
+    return pos + 9, pos + 9 + length
 
 
 def _checked_attachments(
@@ -232,28 +433,8 @@ def trial_key_string(data: Mapping[str, Any]) -> str:
 
 
 def trials_frame(records: list[dict[str, Any]]) -> pd.DataFrame:
-    """Flatten decoded trial messages into a DataFrame sorted by (task, episode, trial)."""
-    rows = []
+    """Flatten decoded trials into a DataFrame sorted by (task, episode, trial, repeat)."""
+    columns = Columns()
     for data in records:
-        row = {
-            "key": trial_key_string(data),
-            **data["key"],
-            "repeat": data.get("repeat", 0),
-            "scene_seed": data["scene_seed"],
-            "noise_seed": data["noise_seed"],
-            "status": data["status"],
-            "success": data["success"],
-            "steps": data["steps"],
-            "duration_s": data["duration_s"],
-            "error": data["error"],
-        }
-        row.update({f"stage.{k}": v for k, v in data["stages"].items()})
-        row.update(
-            {f"metric.{k}": (float("nan") if v is None else v) for k, v in data["metrics"].items()}
-        )
-        rows.append(row)
-    frame = pd.DataFrame(rows, columns=None if rows else BASE_COLUMNS)
-    if rows:
-        frame = frame.sort_values(["task", "episode", "trial", "repeat"], kind="stable")
-        frame = frame.reset_index(drop=True)
-    return frame
+        columns.add(data)
+    return columns.frame()

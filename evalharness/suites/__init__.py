@@ -35,7 +35,10 @@ class StepResult(NamedTuple):
 
 
 class TaskEnv(Protocol):
-    """One task's env, reused across the trials a worker runs."""
+    """One task's env, reused across the trials a worker runs.
+
+    Optional, for `evalharness replay`: ``mujoco() -> (MjModel, MjData)`` (camera frames and
+    simulation time) and ``poses(obs) -> {name: (xyz, quaternion xyzw)}`` (frame transforms)."""
 
     instruction: str
     action_low: np.ndarray

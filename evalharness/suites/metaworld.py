@@ -99,6 +99,22 @@ class MetaWorldTaskEnv:
             stages["grasped"] = bool(info["grasp_success"])
         return StepResult(obs, bool(info["success"]), stages)
 
+    def mujoco(self) -> tuple[Any, Any]:
+        """The MuJoCo model and data (read-only use: replay renders cameras and reads time)."""
+        return self._env.model, self._env.data
+
+    def poses(self, obs: Any) -> dict[str, tuple[Any, Any]]:
+        """Poses (position, quaternion x y z w) of the hand, the object and the goal, as the
+        observation reports them (Meta-World's layout: hand 0:3, object 4:7 + quaternion 7:11
+        (MuJoCo's w x y z), goal 36:39; the hand's orientation is fixed)."""
+        o = np.asarray(obs, dtype=np.float64)
+        w, x, y, z = o[7:11]
+        quat = (x, y, z, w) if abs(w) + abs(x) + abs(y) + abs(z) > 0 else (0.0, 0.0, 0.0, 1.0)
+        out = {"hand": (o[0:3], (0.0, 0.0, 0.0, 1.0)), "object": (o[4:7], quat)}
+        if o.shape[0] >= 39 and np.any(o[36:39]):
+            out["goal"] = (o[36:39], (0.0, 0.0, 0.0, 1.0))
+        return out
+
     def metrics(self) -> dict[str, float]:
         """Distance of the object to its target at the end of the trial."""
         return {"obj_to_target": float(self._info.get("obj_to_target", np.nan))}

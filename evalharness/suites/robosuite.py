@@ -226,6 +226,19 @@ class RobosuiteTaskEnv:
             stages["lifted"] = bool(obs["grasp_pos"][2] > self._start_z + 0.04)
         return StepResult(obs, bool(env._check_success()), stages)
 
+    def mujoco(self) -> tuple[Any, Any]:
+        """The MuJoCo model and data (read-only use: replay renders cameras and reads time)."""
+        return self._env.sim.model._model, self._env.sim.data._data
+
+    def poses(self, obs: Mapping[str, Any]) -> dict[str, tuple[Any, Any]]:
+        """Every pose the observation holds: ``<name>_pos`` with ``<name>_quat`` (robosuite's
+        x y z w), e.g. robot0_eef and the task's objects."""
+        out = {}
+        for name, value in obs.items():
+            if name.endswith("_pos") and f"{name[:-4]}_quat" in obs:
+                out[name[:-4]] = (np.asarray(value), np.asarray(obs[f"{name[:-4]}_quat"]))
+        return out
+
     def metrics(self) -> dict[str, float]:
         """Height gained by the grasped object, and its distance to the target if any."""
         pos = self.info.grasp_pos(self._env)

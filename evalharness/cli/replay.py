@@ -1,0 +1,180 @@
+"""`evalharness replay`: re-execute recorded trials, check them, record every step."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shlex
+import sys
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import click
+
+from evalharness.cli import exit_codes
+
+
+@click.command(epilog=exit_codes(0, 2, 4, 130))
+@click.argument("run_file", type=click.Path(dir_okay=False, path_type=Path), metavar="RUN.mcap")
+@click.option("--trial", "keys", multiple=True, metavar="KEY", help="A trial key (repeatable).")
+@click.option("--failures", is_flag=True, help="Every trial that did not succeed.")
+@click.option("--all", "every", is_flag=True, help="Every recorded trial.")
+@click.option(
+    "-o",
+    "--out",
+    "out",
+    required=True,
+    type=click.Path(dir_okay=False, path_type=Path),
+    metavar="REPLAY.mcap",
+    help="Replay file to write (its directory is created).",
+)
+@click.option("--force", is_flag=True, help="Overwrite an existing replay file.")
+@click.option(
+    "--checkpoint",
+    default=None,
+    metavar="PATH",
+    help="Where the recorded checkpoint is now (its digest, of the file's name and content, must"
+    " be the recorded one).",
+)
+@click.option(
+    "--policy",
+    "policy_spec",
+    default=None,
+    metavar="remote:HOST:PORT",
+    help="Replay through a policy server (`evalharness serve`; token from $EVALHARNESS_TOKEN)"
+    " serving the recorded policy and checkpoint; default: build the recorded policy here.",
+)
+@click.option(
+    "--cameras",
+    default=None,
+    metavar="NAMES",
+    help="Record these cameras' frames as JPEG (comma-separated MuJoCo camera names, e.g."
+    " corner for Meta-World, agentview for robosuite); rendered offscreen (MUJOCO_GL, default"
+    " egl).",
+)
+@click.option(
+    "--camera-size",
+    type=click.IntRange(16, 2048),
+    default=128,
+    show_default=True,
+    help="Camera frame width and height in pixels.",
+)
+def replay(
+    run_file: Path,
+    keys: tuple[str, ...],
+    failures: bool,
+    every: bool,
+    out: Path,
+    force: bool,
+    checkpoint: str | None,
+    policy_spec: str | None,
+    cameras: str | None,
+    camera_size: int,
+) -> None:
+    """Re-execute trials of RUN.mcap from what it records (scenario, seeds, policy, checkpoint
+    and its digest), check that each replayed outcome (status, success, steps, stages) is the
+    recorded one, and write REPLAY.mcap with every step for Foxglove / Lichtblick: actions,
+    observations, poses (foxglove.FrameTransforms), stage flags, the instruction and, with
+    --cameras, camera frames (foxglove.CompressedImage), on simulation time.
+
+    Exit code 4 when a replayed outcome differs from the recorded one (each difference is
+    listed): the trial is not reproducible with this code and machine."""
+    from evalharness.errors import EvalHarnessError
+
+    if sum((bool(keys), failures, every)) != 1:
+        raise EvalHarnessError("choose the trials: one of --trial KEY..., --failures or --all")
+    if out.exists() and not force:
+        raise EvalHarnessError(f"{out} already exists; --force overwrites it")
+    if out.resolve() == run_file.resolve():
+        raise EvalHarnessError("the replay file cannot be the run file it replays")
+    camera_names = [c.strip() for c in (cameras or "").split(",") if c.strip()]
+    if cameras is not None and not camera_names:
+        raise EvalHarnessError("--cameras needs at least one camera name")
+    if camera_names:
+        os.environ.setdefault("MUJOCO_GL", "egl")
+
+    from evalharness.outputs import ensure_dir
+    from evalharness.policies.loader import build_policy, close_quietly, policy_identity
+    from evalharness.record.reader import read_run
+    from evalharness.replay import ReplayMismatch, check_policy, planned_trials, select
+    from evalharness.replay import replay as do_replay
+    from evalharness.suites import load_adapter
+
+    run = read_run(run_file)
+    if run.damaged:
+        click.echo(f"warning: {run_file}: {run.state()}", err=True)
+    chosen = select(run, keys, failures, every)
+    if not chosen:
+        click.echo(f"no {'failed ' if failures else ''}trials in {run_file}: nothing to replay")
+        return
+    planned_trials(run)  # the scenario rebuilds the recorded trial set, before any work
+    recorded = run.info["policy"]
+    if policy_spec is not None:
+        if not policy_spec.startswith("remote:"):
+            raise EvalHarnessError(
+                "--policy takes remote:HOST:PORT (a server of the recorded policy); without it"
+                " the recorded policy is built here"
+            )
+        if checkpoint is not None:
+            raise EvalHarnessError("--checkpoint is the server's with --policy remote:...")
+        policy = build_policy(policy_spec)
+        identity = dict(policy.identity["served"])
+    else:
+        ckpt = checkpoint if checkpoint is not None else recorded.get("checkpoint")
+        if ckpt is not None and not Path(ckpt).exists():
+            raise EvalHarnessError(
+                f"checkpoint {ckpt} (recorded in the run file) is not here;"
+                " --checkpoint PATH says where it is now"
+            )
+        identity = policy_identity(recorded["spec"], ckpt, recorded.get("args"))
+        policy = None
+    try:
+        for warning in check_policy(run, identity):
+            click.echo(f"warning: {warning}", err=True)
+        if policy is None:
+            policy = build_policy(recorded["spec"], ckpt, recorded.get("args"))
+        suite = load_adapter(run.info["suite"]["adapter"])
+        ensure_dir(out.parent)
+        info = {
+            **run.info,
+            "replay": {
+                "of": str(run_file),
+                "of_digest": "sha256:"
+                + hashlib.sha256(json.dumps(run.info, sort_keys=True).encode()).hexdigest(),
+                "trials": len(chosen),
+                "cameras": camera_names,
+                "command": shlex.join(["evalharness", *sys.argv[1:]]),
+                "started_at": datetime.now(UTC).isoformat(timespec="seconds"),
+                "policy": identity,
+            },
+        }
+
+        def report(record: object, mismatches: list[Any]) -> None:
+            from evalharness.rollout import TrialRecord
+
+            assert isinstance(record, TrialRecord)
+            key = f"{record.key}" + (f"#{record.repeat}" if record.repeat else "")
+            what = f"{record.status}, success={record.success}, {record.steps} steps"
+            verdict = "reproduced" if not mismatches else "MISMATCH"
+            click.echo(f"{key}: {verdict} ({what})")
+            for m in mismatches:
+                click.echo(f"  {m.field}: recorded {m.recorded!r}, replayed {m.replayed!r}")
+
+        result = do_replay(
+            run, chosen, policy, suite, out, info, camera_names, camera_size, on_trial=report
+        )
+    finally:
+        if policy is not None:
+            close_quietly(policy)
+    n = len(result.replayed)
+    if result.mismatches:
+        bad = len({m.key for m in result.mismatches})
+        raise ReplayMismatch(
+            f"{bad} of {n} replayed trials did not reproduce their recorded outcome"
+            f" (replay file {out} written)",
+            [str(m) for m in result.mismatches],
+        )
+    channels = "actions, observations, poses, stages" + (", cameras" if camera_names else "")
+    click.echo(f"replayed {n} trials: all reproduced; wrote {out} ({channels})")

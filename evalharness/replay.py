@@ -1,0 +1,461 @@
+"""Replay: re-execute chosen trials of a run file, check each reproduces its recorded outcome,
+and record every step of them for viewing in Foxglove / Lichtblick.
+
+A trial is a pure function of its key, seeds, policy and checkpoint, so the run file holds all
+that is needed: the scenario and manifest (the trial set), the policy spec, arguments, checkpoint
+path and content digest, the code identity. `replay` rebuilds the scenario (its manifest digest
+must match), builds the policy (a changed checkpoint is refused; changed code is reported) and
+runs each trial through the same `rollout.run_trial` as `run`, with an observer that only reads.
+
+The replay file is a run file (the replayed trials on ``/evalharness/trial``, so `inspect`,
+every MCAP reader and the Node test read it) with per-step channels in Foxglove's well-known
+JSON schemas, on a timeline of simulation time (trials one after another, a second apart):
+
+* ``/replay/action``, ``/replay/obs/<name>``: numeric vectors (``evalharness.Values``);
+* ``/replay/tf``: ``foxglove.FrameTransforms`` of the poses the adapter reports (end
+  effector, objects, goal) in frame ``world``;
+* ``/replay/stages``: stage flags and success, when they change (``evalharness.Stages``);
+* ``/replay/log``: the instruction and the outcome (``foxglove.Log``);
+* ``/replay/camera/<name>``: ``foxglove.CompressedImage`` (JPEG) with ``cameras``.
+"""
+
+from __future__ import annotations
+
+import base64
+import io
+import json
+import math
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from evalharness.errors import EvalHarnessError, RunFailed
+from evalharness.record.reader import Run, trial_key_string
+from evalharness.record.writer import RunWriter
+from evalharness.rollout import TrialRecord, run_trial
+from evalharness.scenarios import Trial, key_string, parse_scenario
+
+REPLAY_METADATA = "evalharness.replay"
+MISMATCH_EXIT = 4
+COMPARED = ("status", "success", "steps", "stages")
+_TIME = {
+    "type": "object",
+    "properties": {"sec": {"type": "integer", "minimum": 0}, "nsec": {"type": "integer"}},
+}
+_XYZ = {"type": "object", "properties": {k: {"type": "number"} for k in "xyz"}}
+_XYZW = {"type": "object", "properties": {k: {"type": "number"} for k in "xyzw"}}
+SCHEMAS: dict[str, dict[str, Any]] = {
+    "evalharness.Values": {
+        "type": "object",
+        "description": "a numeric vector at a step of a replayed trial",
+        "properties": {
+            "timestamp": _TIME,
+            "step": {"type": "integer"},
+            "values": {"type": "array", "items": {"type": "number"}},
+        },
+    },
+    "evalharness.Stages": {
+        "type": "object",
+        "description": "stage flags (reached at this step) and success of a replayed trial",
+        "properties": {
+            "timestamp": _TIME,
+            "step": {"type": "integer"},
+            "key": {"type": "string"},
+            "success": {"type": "boolean"},
+            "stages": {
+                "type": "array",
+                "items": {
+                    "type": "object",
+                    "properties": {"name": {"type": "string"}, "reached": {"type": "boolean"}},
+                },
+            },
+        },
+    },
+    "foxglove.FrameTransforms": {
+        "type": "object",
+        "properties": {
+            "transforms": {
+                "type": "array",
+                "items": {
+                    "type": "object",
+                    "properties": {
+                        "timestamp": _TIME,
+                        "parent_frame_id": {"type": "string"},
+                        "child_frame_id": {"type": "string"},
+                        "translation": _XYZ,
+                        "rotation": _XYZW,
+                    },
+                },
+            }
+        },
+    },
+    "foxglove.Log": {
+        "type": "object",
+        "properties": {
+            "timestamp": _TIME,
+            "level": {"type": "integer", "description": "1 debug, 2 info, 3 warning, 4 error"},
+            "message": {"type": "string"},
+            "name": {"type": "string"},
+            "file": {"type": "string"},
+            "line": {"type": "integer"},
+        },
+    },
+    "foxglove.CompressedImage": {
+        "type": "object",
+        "properties": {
+            "timestamp": _TIME,
+            "frame_id": {"type": "string"},
+            "data": {"type": "string", "contentEncoding": "base64"},
+            "format": {"type": "string"},
+        },
+    },
+}
+for _name, _schema in SCHEMAS.items():
+    _schema["title"] = _name
+
+
+@dataclass(frozen=True)
+class Mismatch:
+    key: str
+    field: str
+    recorded: Any
+    replayed: Any
+
+    def __str__(self) -> str:
+        return f"{self.key}: {self.field} recorded {self.recorded!r}, replayed {self.replayed!r}"
+
+
+@dataclass
+class ReplayResult:
+    replayed: list[TrialRecord] = field(default_factory=list)
+    mismatches: list[Mismatch] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)
+
+
+def select(run: Run, keys: Sequence[str], failures: bool, every: bool) -> list[dict[str, Any]]:
+    """The recorded trials to replay, in plan order."""
+    by_key = {trial_key_string(r): r for r in run.records}
+    if every:
+        chosen = list(by_key)
+    elif failures:
+        chosen = [k for k, r in by_key.items() if not r["success"]]
+    else:
+        unknown = [k for k in keys if k not in by_key]
+        if unknown:
+            raise EvalHarnessError(
+                f"trial {unknown[0]} is not recorded in {run.path}"
+                f" (keys look like {next(iter(by_key), 'suite/task/0/0')})"
+            )
+        chosen = list(dict.fromkeys(keys))
+    order = {k: i for i, k in enumerate(sorted(by_key, key=_plan_sort(run)))}
+    return [by_key[k] for k in sorted(chosen, key=order.__getitem__)]
+
+
+def _plan_sort(run: Run) -> Callable[[str], tuple[int, int, int, int]]:
+    tasks = {t["name"]: i for i, t in enumerate(run.manifest.get("tasks", []))}
+
+    def key(k: str) -> tuple[int, int, int, int]:
+        base, _, repeat = k.partition("#")
+        _, task, episode, trial = base.rsplit("/", 3)
+        return tasks.get(task, len(tasks)), int(episode), int(trial), int(repeat or 0)
+
+    return key
+
+
+def planned_trials(run: Run) -> dict[str, Trial]:
+    """The run's trials by key, rebuilt from its scenario and overrides; the manifest digest
+    must be the recorded one (the same trial set, seeds included)."""
+    suite = run.info["suite"]
+    over = suite.get("overrides", {})
+    scenario = parse_scenario(run.scenario_text, suite.get("source", "scenario.toml")).narrow(
+        over.get("tasks"), over.get("episodes"), over.get("trials"), over.get("seed")
+    )
+    if scenario.manifest_digest != suite["manifest_digest"]:
+        raise EvalHarnessError(
+            f"{run.path}: its scenario does not rebuild the recorded trial set"
+            " (manifest digest differs); the file cannot be replayed"
+        )
+    return {key_string(t.key, t.repeat): t for t in scenario.trials(int(run.info.get("repeat", 0)))}
+
+
+def check_policy(run: Run, identity: Mapping[str, Any]) -> list[str]:
+    """Refuse a policy whose checkpoint content differs from the recorded one; return warnings
+    for a changed code identity (the outcome check then says whether it matters)."""
+    recorded = run.info["policy"]
+    if recorded.get("checkpoint_digest") != identity.get("checkpoint_digest"):
+        raise EvalHarnessError(
+            f"the checkpoint differs from the one {run.path} was recorded with"
+            f" (recorded {recorded.get('checkpoint_digest')}, now"
+            f" {identity.get('checkpoint_digest')}): its trials cannot be reproduced;"
+            " pass --checkpoint with the recorded file"
+        )
+    if recorded.get("spec") != identity.get("spec") or recorded.get("args") != identity.get("args"):
+        raise EvalHarnessError(
+            f"the policy differs from the recorded one ({recorded.get('spec')}"
+            f" {json.dumps(recorded.get('args'))})"
+        )
+    warnings = []
+    old, new = recorded.get("code"), identity.get("code")
+    if old and new and old != new:
+        warnings.append(
+            "the policy's code differs from the recorded one (package versions or source"
+            " digests): outcomes may not reproduce"
+        )
+    return warnings
+
+
+def compare_outcome(recorded: Mapping[str, Any], replayed: TrialRecord) -> list[Mismatch]:
+    key = trial_key_string(recorded)
+    now = replayed.to_json()
+    return [
+        Mismatch(key, name, recorded[name], now[name])
+        for name in COMPARED
+        if recorded[name] != now[name]
+    ]
+
+
+class _Recorder:
+    """The rollout observer: writes the per-step channels of one trial."""
+
+    def __init__(self, out: _Channels, env: Any, key: str, base_ns: int, cameras: Sequence[str]):
+        self.out, self.env, self.key, self.base_ns = out, env, key, base_ns
+        self.cameras = cameras
+        self.mujoco = env.mujoco() if callable(getattr(env, "mujoco", None)) else None
+        self.t0 = 0.0
+        self.stages: dict[str, bool] = {}
+        self.success = False
+        self.last_ns = base_ns
+        self.renderers: dict[str, Any] = {}
+
+    def now(self, step: int) -> int:
+        if self.mujoco is not None:
+            return self.base_ns + round((float(self.mujoco[1].time) - self.t0) * 1e9)
+        return self.base_ns + step * 50_000_000  # 20 Hz when the env gives no time
+
+    def reset(self, obs: Any) -> None:
+        if self.mujoco is not None:
+            self.t0 = float(self.mujoco[1].time)
+        self.stages = dict.fromkeys(self.env.stage_names, False)
+        t = self.now(0)
+        self.out.log(t, f"{self.key}: {self.env.instruction}")
+        self._observe(t, 0, obs)
+        self._stages(t, 0)
+
+    def step(self, step: int, action: np.ndarray, result: Any) -> None:
+        t = self.now(step)
+        self.last_ns = t
+        self.out.values("/replay/action", t, step, action)
+        self._observe(t, step, result.obs)
+        changed = False
+        for name, reached in result.stages.items():
+            if reached and not self.stages.get(name, False):
+                self.stages[name] = changed = True
+        if result.success != self.success:
+            self.success, changed = bool(result.success), True
+        if changed:
+            self._stages(t, step)
+
+    def _stages(self, t: int, step: int) -> None:
+        self.out.message(
+            "/replay/stages",
+            "evalharness.Stages",
+            t,
+            {
+                "timestamp": _stamp(t),
+                "step": step,
+                "key": self.key,
+                "success": self.success,
+                "stages": [{"name": k, "reached": v} for k, v in self.stages.items()],
+            },
+        )
+
+    def _observe(self, t: int, step: int, obs: Any) -> None:
+        parts = obs.items() if isinstance(obs, Mapping) else [("state", obs)]
+        for name, value in parts:
+            arr = np.asarray(value)
+            if arr.dtype.kind in "fiub" and arr.ndim <= 1:
+                self.out.values(f"/replay/obs/{name}", t, step, arr.reshape(-1))
+        poses = getattr(self.env, "poses", None)
+        if callable(poses):
+            transforms = [
+                {
+                    "timestamp": _stamp(t),
+                    "parent_frame_id": "world",
+                    "child_frame_id": name,
+                    "translation": dict(zip("xyz", map(float, pos), strict=True)),
+                    "rotation": dict(zip("xyzw", map(float, quat), strict=True)),
+                }
+                for name, (pos, quat) in poses(obs).items()
+            ]
+            self.out.message(
+                "/replay/tf", "foxglove.FrameTransforms", t, {"transforms": transforms}
+            )
+        for camera in self.cameras:
+            self.out.image(f"/replay/camera/{camera}", t, self._render(camera))
+
+    def _render(self, camera: str) -> np.ndarray:
+        import mujoco
+
+        assert self.mujoco is not None
+        model, data = self.mujoco
+        renderer = self.renderers.get(camera)
+        if renderer is None:
+            renderer = self.renderers[camera] = mujoco.Renderer(model, self.out.size, self.out.size)
+        renderer.update_scene(data, camera)
+        return np.asarray(renderer.render())
+
+    def close(self) -> None:
+        for renderer in self.renderers.values():
+            renderer.close()
+
+
+class _Channels:
+    """The replay file's extra channels on a RunWriter."""
+
+    def __init__(self, writer: RunWriter, size: int) -> None:
+        self.writer, self.size = writer, size
+        self.ids: dict[str, int] = {}
+        self.schemas: dict[str, int] = {}
+
+    def message(self, topic: str, schema: str, t: int, data: Mapping[str, Any]) -> None:
+        channel = self.ids.get(topic)
+        if channel is None:
+            if schema not in self.schemas:
+                self.schemas[schema] = self.writer.register_schema(schema, SCHEMAS[schema])
+            channel = self.ids[topic] = self.writer.register_channel(topic, self.schemas[schema])
+        self.writer.add_message(channel, t, json.dumps(data).encode())
+
+    def values(self, topic: str, t: int, step: int, values: Any) -> None:
+        vals = [float(v) if math.isfinite(float(v)) else 0.0 for v in np.asarray(values).ravel()]
+        self.message(
+            topic, "evalharness.Values", t, {"timestamp": _stamp(t), "step": step, "values": vals}
+        )
+
+    def log(self, t: int, text: str, level: int = 2) -> None:
+        self.message(
+            "/replay/log",
+            "foxglove.Log",
+            t,
+            {
+                "timestamp": _stamp(t),
+                "level": level,
+                "message": text,
+                "name": "evalharness.replay",
+                "file": "",
+                "line": 0,
+            },
+        )
+
+    def image(self, topic: str, t: int, pixels: np.ndarray) -> None:
+        from PIL import Image
+
+        buf = io.BytesIO()
+        Image.fromarray(pixels).save(buf, format="JPEG", quality=90)
+        self.message(
+            topic,
+            "foxglove.CompressedImage",
+            t,
+            {
+                "timestamp": _stamp(t),
+                "frame_id": topic.rsplit("/", 1)[-1],
+                "data": base64.b64encode(buf.getvalue()).decode(),
+                "format": "jpeg",
+            },
+        )
+
+
+def _stamp(t: int) -> dict[str, int]:
+    return {"sec": t // 1_000_000_000, "nsec": t % 1_000_000_000}
+
+
+def replay(
+    run: Run,
+    chosen: Sequence[Mapping[str, Any]],
+    policy: Any,
+    suite: Any,
+    out: Path,
+    info: dict[str, Any],
+    cameras: Sequence[str] = (),
+    camera_size: int = 128,
+    on_trial: Callable[[TrialRecord, list[Mismatch]], None] | None = None,
+) -> ReplayResult:
+    """Replay `chosen` (recorded trials of `run`) with `policy` on `suite`, writing `out`."""
+    plan = planned_trials(run)
+    adapter = run.info["suite"]["adapter"]
+    result = ReplayResult()
+    envs: dict[tuple[str, str], Any] = {}
+    base_ns = 0
+    with RunWriter(out, info, run.scenario_text, run.manifest) as writer:
+        channels = _Channels(writer, camera_size)
+        try:
+            for recorded in chosen:
+                key = trial_key_string(recorded)
+                trial = plan[key]
+                env_key = (trial.key.task, json.dumps(dict(trial.options), sort_keys=True))
+                if env_key not in envs:
+                    envs[env_key] = suite.make_env(trial.key.task, trial.options)
+                env = envs[env_key]
+                if cameras:
+                    _check_cameras(env, cameras)
+                recorder = _Recorder(channels, env, key, base_ns, cameras)
+                try:
+                    record = run_trial(trial, env, policy, adapter, observer=recorder)
+                finally:
+                    recorder.close()
+                end = max(recorder.last_ns, base_ns)
+                mismatches = compare_outcome(recorded, record)
+                verdict = (
+                    "reproduced"
+                    if not mismatches
+                    else "MISMATCH: "
+                    + "; ".join(
+                        f"{m.field} recorded {m.recorded!r}, replayed {m.replayed!r}"
+                        for m in mismatches
+                    )
+                )
+                channels.log(end, f"{key}: {record.status}, success={record.success}; {verdict}")
+                writer.write(record, log_time=end)
+                result.replayed.append(record)
+                result.mismatches += mismatches
+                if on_trial is not None:
+                    on_trial(record, mismatches)
+                base_ns = (math.ceil(end / 1e9) + 1) * 1_000_000_000
+        finally:
+            for env in envs.values():
+                try:
+                    env.close()
+                except Exception:
+                    pass
+            writer.add_metadata(
+                REPLAY_METADATA,
+                {
+                    "of": str(run.path),
+                    "replayed": len(result.replayed),
+                    "mismatches": [str(m) for m in result.mismatches],
+                },
+            )
+    return result
+
+
+def _check_cameras(env: Any, cameras: Sequence[str]) -> None:
+    handles = env.mujoco() if callable(getattr(env, "mujoco", None)) else None
+    if handles is None:
+        raise EvalHarnessError("this suite's env gives no MuJoCo handles: no camera frames")
+    import mujoco
+
+    model = handles[0]
+    names = [mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_CAMERA, i) for i in range(model.ncam)]
+    unknown = [c for c in cameras if c not in names]
+    if unknown:
+        raise EvalHarnessError(
+            f"unknown camera {unknown[0]!r}; this task's cameras are: {', '.join(names)}"
+        )
+
+
+class ReplayMismatch(RunFailed):
+    """Replayed outcomes differ from the recorded ones (exit code 4)."""
+
+    exit_code = MISMATCH_EXIT

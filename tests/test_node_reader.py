@@ -1,0 +1,143 @@
+"""Run files read by an independent, non-Python reader agree with evalharness's own reader.
+
+tests/node/read_run.mjs reads each file with the official TypeScript MCAP library (@mcap/core,
+pinned in tests/node/package-lock.json): McapIndexedReader over the summary and indexes, and
+McapStreamReader with CRC validation over the whole file, plus its own CRC-32 of the summary,
+data section, chunks and attachments. Its trials (keys, exact seeds, status, success) must be
+the ones evalharness.record.reader.read_run returns. It needs `node` and
+`npm ci --prefix tests/node`; without them these tests fail (they are never skipped).
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+from pathlib import Path
+from typing import Any
+
+import pytest
+from helpers import write_run
+
+from evalharness.record.reader import read_run, trial_key_string
+
+ROOT = Path(__file__).resolve().parents[1]
+NODE_DIR = ROOT / "tests" / "node"
+SCRIPT = NODE_DIR / "read_run.mjs"
+MCAP_CORE = NODE_DIR / "node_modules" / "@mcap" / "core" / "package.json"
+MCAP_CORE_VERSION = "2.2.2"
+INSTALL = "npm ci --prefix tests/node"
+# the seed form each schema version writes: bare JSON integers, then strings of decimal digits
+SEED_FORM = {1: "integer", 2: "string"}
+
+
+def _node() -> str:
+    node = shutil.which("node")
+    if node is None:
+        pytest.fail(
+            "node (Node.js >= 18) is not on PATH: it is needed to read run files with the"
+            f" TypeScript MCAP library; install it, then run `{INSTALL}` from the repo root"
+        )
+    if not MCAP_CORE.is_file():
+        pytest.fail(f"{MCAP_CORE.parent} is missing: run `{INSTALL}` from the repo root")
+    version = json.loads(MCAP_CORE.read_text())["version"]
+    if version != MCAP_CORE_VERSION:
+        pytest.fail(
+            f"@mcap/core {version} is installed in tests/node, the lock pins"
+            f" {MCAP_CORE_VERSION}: run `{INSTALL}` from the repo root"
+        )
+    return node
+
+
+def node_read(*paths: Path | str) -> dict[str, dict[str, Any]]:
+    """Run read_run.mjs once on `paths`; its results by path (as given)."""
+    proc = subprocess.run(
+        [_node(), str(SCRIPT), *map(str, paths)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == 0, f"read_run.mjs failed (exit {proc.returncode}):\n{proc.stderr}"
+    results = [json.loads(line) for line in proc.stdout.splitlines()]
+    assert [r["path"] for r in results] == list(map(str, paths))
+    return {r["path"]: r for r in results}
+
+
+def committed_run_files() -> list[str]:
+    out = subprocess.run(
+        ["git", "ls-files", "-z", "*.mcap"], cwd=ROOT, capture_output=True, check=True
+    ).stdout.decode()
+    return sorted(p for p in out.split("\0") if p)
+
+
+def check_agrees(node: dict[str, Any], path: Path) -> None:
+    """The node reader's view of `path` is the Python reader's, and every CRC checks."""
+    run = read_run(path)
+    assert run.complete and run.problem is None, run.problem
+    where = node["path"]
+
+    assert node["profile"] == "evalharness", where
+    assert node["schema_version"] == run.info["schema_version"], where
+    assert node["n_trials"] == run.info["suite"]["n_trials"], where
+
+    assert node["summary_crc"] != 0 and node["summary_crc_ok"] is True, where
+    if node["data_section_crc"]:
+        assert node["data_section_crc_ok"] is True, where
+    else:
+        assert node["data_section_crc_ok"] is None, where
+    assert node["chunks"] >= min(1, len(run.records)) and node["chunk_crcs_ok"] is True, where
+    assert node["attachment_crcs_ok"] is True, where
+    assert {"scenario.toml", "manifest.json"} <= set(node["attachments"]), where
+    assert "evalharness.run" in node["metadata"], where
+
+    trials = node["trials"]
+    assert node["statistics_message_count"] == len(trials) == len(run.records), where
+    assert [t["key"] for t in trials] == [trial_key_string(r) for r in run.records], where
+    for t, r in zip(trials, run.records, strict=True):
+        assert int(t["scene_seed"]) == r["scene_seed"], (where, t["key"])
+        assert int(t["noise_seed"]) == r["noise_seed"], (where, t["key"])
+        assert (t["status"], t["success"]) == (r["status"], r["success"]), (where, t["key"])
+    if node["schema_version"] >= 2:  # a readable timeline: one second per planned trial
+        times = [int(t["log_time"]) for t in trials]
+        assert all(t % 1_000_000_000 == 0 for t in times), where
+        assert len(set(times)) == len(times), where
+        assert node["data_section_crc"] and node["data_section_crc_ok"] is True, where
+        assert [t["sequence"] for t in trials] == list(range(len(trials))), where
+    expected_form = SEED_FORM.get(node["schema_version"])
+    if trials and expected_form is not None:
+        assert node["seed_form"] == expected_form, where
+
+
+@pytest.fixture(scope="module")
+def committed() -> dict[str, dict[str, Any]]:
+    files = committed_run_files()
+    assert files, "no committed run files (git ls-files '*.mcap')"
+    return node_read(*files)
+
+
+def test_committed_run_files_read_by_mcap_core_agree(committed):
+    assert len(committed) >= 28
+    big = 0
+    for rel, node in committed.items():
+        check_agrees(node, ROOT / rel)
+        big += sum(int(t["scene_seed"]) >= 2**53 for t in node["trials"])
+    assert big, "no seed beyond 2**53: the lossless seed path is not exercised"
+    assert any("#" in t["key"] for node in committed.values() for t in node["trials"])
+
+
+def test_fresh_run_file_read_by_mcap_core_agrees(tmp_path):
+    """Whatever schema version the writer produces now reads the same with @mcap/core."""
+
+    def outcome(trial):
+        k = trial.key
+        status = {(1, 2): "error", (2, 3): "timeout"}.get((k.episode, k.trial), "ok")
+        return (k.episode + k.trial) % 2 == 0, status
+
+    path = tmp_path / "fresh.mcap"
+    written = write_run(path, outcome)
+    node = node_read(path)[str(path)]
+    check_agrees(node, path)
+    assert len(node["trials"]) == len(written)
+    assert {t["status"] for t in node["trials"]} == {"ok", "error", "timeout"}
+    assert {t["success"] for t in node["trials"]} == {True, False}

@@ -1,0 +1,234 @@
+"""`evalharness replay`: recorded trials re-executed from the run file alone reproduce their
+outcomes (a real Meta-World / robosuite rollout, a real learned policy and checkpoint); a
+changed checkpoint is refused; a file whose record was altered is caught (exit 4); the replay
+file has per-step channels in Foxglove's schemas on simulation time."""
+
+from __future__ import annotations
+
+import base64
+import io
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+from mcap.reader import make_reader
+
+from evalharness.record.reader import read_run
+from evalharness.record.writer import RunWriter
+
+SCENARIO = """
+name = "replay-mw"
+adapter = "metaworld"
+seed = 11
+episodes = 3
+trials = 1
+horizon = 40
+[[tasks]]
+name = "reach-v3"
+"""
+
+
+def channels(path: Path) -> dict[str, list]:
+    """Messages by topic (decoded JSON, with log time), and the schema name of each topic."""
+    out: dict[str, list] = {}
+    with open(path, "rb") as fh:
+        for schema, channel, message in make_reader(fh).iter_messages():
+            out.setdefault(channel.topic, []).append(
+                (message.log_time, schema.name, json.loads(message.data))
+            )
+    return out
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory, tiny_checkpoints):
+    from conftest import run_cli
+
+    ckpts, _ = tiny_checkpoints
+    tmp = tmp_path_factory.mktemp("replay")
+    ckpt = tmp / "policy.pt"
+    shutil.copy(ckpts / "early_fusion" / "epoch_2.pt", ckpt)
+    scenario = tmp / "mw.toml"
+    scenario.write_text(SCENARIO)
+    out = tmp / "run.mcap"
+    proc = run_cli(
+        "run",
+        "--policy",
+        "plugin:early_fusion",
+        "--checkpoint",
+        str(ckpt),
+        "--suite",
+        str(scenario),
+        "--out",
+        str(out),
+        "--quiet",
+    )
+    assert proc.returncode == 0, proc.stderr
+    return tmp, out, ckpt
+
+
+def test_replay_failures_reproduces_and_records_every_step(recorded, cli):
+    tmp, run_file, _ = recorded
+    run = read_run(run_file)
+    failed = run.trials[~run.trials["success"]]
+    assert len(failed), "the tiny policy should fail some 40-step trials"
+    out = tmp / "views" / "failures.mcap"
+    proc = cli("replay", str(run_file), "--failures", "-o", str(out))
+    assert proc.returncode == 0, proc.stderr
+    assert f"replayed {len(failed)} trials: all reproduced" in proc.stdout
+    replay = read_run(out)
+    assert replay.complete and sorted(replay.trials["key"]) == sorted(failed["key"])
+    for name in ("status", "success", "steps"):
+        assert list(replay.trials[name]) == list(failed.sort_values("key")[name])
+    assert replay.info["replay"]["of"] == str(run_file)
+
+    topics = channels(out)
+    assert {"/replay/action", "/replay/obs/state", "/replay/tf", "/replay/stages"} <= set(topics)
+    assert {"/replay/log", "/evalharness/trial"} <= set(topics)
+    assert {s for _, s, _ in topics["/replay/tf"]} == {"foxglove.FrameTransforms"}
+    frames = topics["/replay/tf"][0][2]["transforms"]
+    assert {f["child_frame_id"] for f in frames} >= {"hand", "object"}
+    assert all(
+        f["parent_frame_id"] == "world" and set(f["rotation"]) == set("xyzw") for f in frames
+    )
+    # one action per env step of every replayed trial, 4-d for Meta-World
+    actions = topics["/replay/action"]
+    assert len(actions) == int(failed["steps"].sum())
+    assert all(len(m["values"]) == 4 for _, _, m in actions)
+    # simulation time: Meta-World steps are 5 x 2.5 ms; the timestamp field matches log_time
+    first = [t for t, _, m in actions if m["step"] in (1, 2)][:2]
+    assert first[1] - first[0] == 12_500_000
+    for t, _, m in actions:
+        assert m["timestamp"]["sec"] * 1_000_000_000 + m["timestamp"]["nsec"] == t
+    assert [t for t, _, _ in actions] == sorted(t for t, _, _ in actions)
+    logs = [m["message"] for _, _, m in topics["/replay/log"]]
+    assert any("Reach" in text or "reach" in text for text in logs)
+    assert any("reproduced" in text for text in logs)
+
+
+def test_replay_with_cameras_writes_jpeg_frames(recorded, cli):
+    from PIL import Image
+
+    tmp, run_file, _ = recorded
+    key = read_run(run_file).trials["key"].iloc[0]
+    out = tmp / "camera.mcap"
+    proc = cli(
+        "replay",
+        str(run_file),
+        "--trial",
+        key,
+        "-o",
+        str(out),
+        "--cameras",
+        "corner",
+        "--camera-size",
+        "32",
+    )
+    assert proc.returncode == 0, proc.stderr
+    frames = channels(out)["/replay/camera/corner"]
+    steps = int(read_run(run_file).trials.set_index("key").loc[key, "steps"])
+    assert len(frames) == steps + 1  # the reset frame, then one per step
+    _, schema, first = frames[0]
+    assert schema == "foxglove.CompressedImage" and first["format"] == "jpeg"
+    image = Image.open(io.BytesIO(base64.b64decode(first["data"])))
+    assert image.format == "JPEG" and image.size == (32, 32)
+    bad = cli(
+        "replay", str(run_file), "--trial", key, "-o", str(tmp / "x.mcap"), "--cameras", "nope"
+    )
+    assert bad.returncode == 2 and "unknown camera 'nope'" in bad.stderr and "corner" in bad.stderr
+
+
+def test_a_changed_checkpoint_is_refused(recorded, cli):
+    tmp, run_file, ckpt = recorded
+    changed = tmp / "changed.pt"
+    changed.write_bytes(ckpt.read_bytes() + b"\0")
+    proc = cli(
+        "replay", str(run_file), "--all", "-o", str(tmp / "c.mcap"), "--checkpoint", str(changed)
+    )
+    assert proc.returncode == 2
+    assert "checkpoint differs" in proc.stderr and "Traceback" not in proc.stderr
+    assert not (tmp / "c.mcap").exists()
+    moved = tmp / "elsewhere" / ckpt.name  # the same file elsewhere (another machine): accepted
+    moved.parent.mkdir()
+    shutil.copy(ckpt, moved)
+    key = read_run(run_file).trials["key"].iloc[0]
+    ok = cli(
+        "replay",
+        str(run_file),
+        "--trial",
+        key,
+        "-o",
+        str(tmp / "m.mcap"),
+        "--checkpoint",
+        str(moved),
+    )
+    assert ok.returncode == 0, ok.stderr
+
+
+def test_an_altered_record_is_a_mismatch_exit_4(recorded, cli):
+    """Rewrite the run file with one trial's recorded steps changed: replay reports exactly that
+    difference and exits 4 (not reproducible), the replay file still written."""
+    tmp, run_file, _ = recorded
+    run = read_run(run_file)
+    altered = tmp / "altered.mcap"
+    target = run.records[0]
+    with RunWriter(altered, run.info, run.scenario_text, run.manifest) as writer:
+        for data in run.records:
+            writer.write_decoded({**data, "steps": data["steps"] + 1} if data is target else data)
+    key = f"{target['key']['suite']}/{target['key']['task']}/{target['key']['episode']}/{target['key']['trial']}"
+    proc = cli("replay", str(altered), "--all", "-o", str(tmp / "a.mcap"))
+    assert proc.returncode == 4, proc.stderr
+    assert "1 of 3 replayed trials did not reproduce" in proc.stderr
+    assert f"{key}: steps recorded {target['steps'] + 1}, replayed {target['steps']}" in proc.stderr
+    assert read_run(tmp / "a.mcap").complete
+
+
+def test_robosuite_trials_replay(tmp_path, cli):
+    scenario = tmp_path / "rs.toml"
+    scenario.write_text(
+        'name = "replay-rs"\nadapter = "robosuite"\nseed = 2\nepisodes = 1\ntrials = 1\n'
+        'horizon = 30\n[[tasks]]\nname = "Lift"\n'
+    )
+    run_file = tmp_path / "rs.mcap"
+    proc = cli(
+        "run",
+        "--policy",
+        "plugin:oracle",
+        "--suite",
+        str(scenario),
+        "--out",
+        str(run_file),
+        "--quiet",
+    )
+    assert proc.returncode == 0, proc.stderr
+    out = tmp_path / "rs-replay.mcap"
+    proc = cli(
+        "replay",
+        str(run_file),
+        "--all",
+        "-o",
+        str(out),
+        "--cameras",
+        "agentview",
+        "--camera-size",
+        "32",
+    )
+    assert proc.returncode == 0, proc.stderr
+    topics = channels(out)
+    frames = topics["/replay/tf"][0][2]["transforms"]
+    assert "robot0_eef" in {f["child_frame_id"] for f in frames}
+    assert len(topics["/replay/camera/agentview"]) == 31
+    assert len(topics["/replay/action"]) == 30
+
+
+def test_replay_bad_input_is_exit_2(recorded, cli, tmp_path):
+    _, run_file, _ = recorded
+    out = str(tmp_path / "o.mcap")
+    for args, message in (
+        ((), "choose the trials"),
+        (("--trial", "replay-mw/reach-v3/9/9"), "is not recorded"),
+        (("--all", "--failures"), "choose the trials"),
+        (("--all", "--policy", "plugin:oracle"), "--policy takes remote:HOST:PORT"),
+    ):
+        proc = cli("replay", str(run_file), *args, "-o", out)
+        assert proc.returncode == 2 and message in proc.stderr, (args, proc.stderr)
