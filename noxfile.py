@@ -12,6 +12,7 @@ def tests(session: nox.Session) -> None:
     session.install(
         "torch==2.13.0", "-e", ".[metaworld,robosuite,learned,plot,test]", "-e", TEST_PLUGIN
     )
+    session.run("npm", "ci", "--silent", "--prefix", "tests/node", external=True)
     session.run("python", "-m", "pytest", "-q", *session.posargs)
 
 
@@ -35,3 +36,4 @@ def bench(session: nox.Session) -> None:
     session.run("python", "tests/benchmarks/bench_throughput.py", *session.posargs)
     session.run("python", "tests/benchmarks/bench_service.py")
     session.run("python", "tests/benchmarks/bench_sequential.py")
+    session.run("python", "tests/benchmarks/bench_read.py")

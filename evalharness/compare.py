@@ -89,6 +89,23 @@ def _task_specs(run: Run) -> dict[str, dict[str, Any]]:
     }
 
 
+def _pair_ids(fb: pd.DataFrame, fo: pd.DataFrame) -> tuple[np.ndarray, np.ndarray]:
+    """An integer per trial key (suite, task, episode, trial, repeat), the same in both frames:
+    merging on it is much faster than on the key strings."""
+    parts = []
+    for name in ("suite", "task"):
+        codes, _ = pd.factorize(pd.concat([fb[name], fo[name]], ignore_index=True))
+        parts.append(codes.astype(np.int64))
+    for name in ("episode", "trial", "repeat"):
+        parts.append(np.concatenate([fb[name].to_numpy(np.int64), fo[name].to_numpy(np.int64)]))
+    ids = np.zeros(len(fb) + len(fo), dtype=np.int64)
+    for part in parts:  # mixed radix: injective while the product of the ranges fits
+        ids = ids * (int(part.max()) + 1) + part
+    if np.prod([float(p.max()) + 1 for p in parts]) >= 2.0**62:
+        ids = pd.factorize(pd.concat([fb["key"], fo["key"]], ignore_index=True))[0]
+    return ids[: len(fb)], ids[len(fb) :]
+
+
 def pair_runs(base: Run, other: Run, allow_partial: bool = False, errors: str = "fail") -> Pairing:
     """Pair two runs by trial key. Raises EvalHarnessError (exit 2) saying what differs."""
     if errors not in ("fail", "exclude"):
@@ -113,21 +130,19 @@ def pair_runs(base: Run, other: Run, allow_partial: bool = False, errors: str = 
     fb, fo = base.trials, other.trials
     if len(fb) == 0 or len(fo) == 0:
         raise EvalHarnessError(f"cannot pair {label}: a run has no trials")
-    keys_b, keys_o = set(fb["key"]), set(fo["key"])
-    only_b, only_o = keys_b - keys_o, keys_o - keys_b
+    cols = ["status", "success"]
+    stage_cols = sorted({c for c in [*fb.columns, *fo.columns] if c.startswith("stage.")})
+    left = fb.reindex(columns=["key", "task", "episode", "trial", *cols, *stage_cols])
+    right = fo.reindex(columns=[*cols, *stage_cols])
+    left["_id"], right["_id"] = _pair_ids(fb, fo)
+    merged = pd.merge(left, right, on="_id", suffixes=("_base", "_other")).drop(columns="_id")
+    # keys are unique within a run (the reader drops duplicates)
+    only_b, only_o = len(fb) - len(merged), len(fo) - len(merged)
     if (only_b or only_o) and not allow_partial:
         raise EvalHarnessError(
-            f"cannot pair {label}: {len(only_b)} trials only in the first, {len(only_o)} only in"
+            f"cannot pair {label}: {only_b} trials only in the first, {only_o} only in"
             " the second (an incomplete run?); pass --allow-partial to compare the shared ones"
         )
-    cols = ["key", "task", "episode", "trial", "status", "success"]
-    stage_cols = sorted({c for c in [*fb.columns, *fo.columns] if c.startswith("stage.")})
-    merged = pd.merge(
-        fb.reindex(columns=cols + stage_cols),
-        fo.reindex(columns=cols + stage_cols),
-        on=["key", "task", "episode", "trial"],
-        suffixes=("_base", "_other"),
-    )
     if len(merged) == 0:
         raise EvalHarnessError(f"cannot pair {label}: no trial keys in common")
     merged["ok_base"] = merged["status_base"] == "ok"
@@ -148,16 +163,17 @@ def pair_runs(base: Run, other: Run, allow_partial: bool = False, errors: str = 
             )
     for side in ("base", "other"):
         merged[f"success_{side}"] = merged[f"success_{side}"].astype(bool) & merged[f"ok_{side}"]
-    order = [t for t in base.info["suite"].get("tasks", []) if t in set(merged["task"])]
-    order += sorted(set(merged["task"]) - set(order))
+    present = set(merged["task"].unique())
+    order = [t for t in base.info["suite"].get("tasks", []) if t in present]
+    order += sorted(present - set(order))
     merged = merged.sort_values(["episode", "trial"]).reset_index(drop=True)
     gone = [t for t in base.info["suite"].get("tasks", []) if t in before and t not in order]
     gone += sorted(set(before.index) - set(order) - set(gone))
     return Pairing(
         merged,
         tuple(order),
-        len(only_b),
-        len(only_o),
+        only_b,
+        only_o,
         errors_b,
         errors_o,
         excluded,
@@ -309,22 +325,32 @@ def _interval(estimate_low_high: tuple[float, float, float], conf: float, how: s
 
 
 def _table(
-    task: str, sb: np.ndarray, so: np.ndarray, clusters: np.ndarray, opts: TableOptions
+    task: str,
+    sb: np.ndarray,
+    so: np.ndarray,
+    clusters: np.ndarray,
+    names: np.ndarray,
+    opts: TableOptions,
 ) -> TableResult:
     """Test one paired table; `sb`, `so` are the success vectors (shape (n,)), `clusters` the
-    scene (task/episode) of each pair."""
+    scene (task/episode) of each pair as codes into `names` ("task/episode")."""
     if opts.inference not in INFERENCES:
         raise EvalHarnessError(f"--inference must be one of {', '.join(INFERENCES)}")
     a, b = int(np.sum(sb & so)), int(np.sum(sb & ~so))
     c, d = int(np.sum(~sb & so)), int(np.sum(~sb & ~so))
     n = a + b + c + d
     test = mcnemar(b, c, opts.method, opts.threshold)
-    per = (
-        pd.DataFrame({"e": clusters, "b": sb & ~so, "c": ~sb & so, "yb": sb, "yo": so})
-        .groupby("e", sort=True)
-        .agg(b=("b", "sum"), c=("c", "sum"), n=("b", "size"), yb=("yb", "sum"), yo=("yo", "sum"))
-    )
-    bk, ck, nk = per["b"].to_numpy(), per["c"].to_numpy(), per["n"].to_numpy()
+    # per scene, in the order of the scene names (clusters are codes into `names`)
+    codes, inverse = np.unique(clusters, return_inverse=True)
+    rank = np.argsort(np.argsort(np.asarray(names, dtype=object)[codes], kind="stable"))
+    slot = rank[inverse]
+    size = len(codes)
+
+    def per_scene(values: np.ndarray) -> np.ndarray:
+        return np.bincount(slot, weights=values, minlength=size).astype(np.int64)
+
+    bk, ck = per_scene(sb & ~so), per_scene(~sb & so)
+    nk = np.bincount(slot, minlength=size).astype(np.int64)
     clustered = (obuchowski(bk, ck), durkalski(bk, ck, nk), sign_flip(bk, ck, opts.seed))
     conf = opts.confidence
     if opts.inference == "scenes":
@@ -332,7 +358,7 @@ def _table(
         diff = tango(a, c, b, d, conf)  # other - baseline = (c - b) / n
         p, how, low = test.p_value, test.method, smallest_p(b + c, opts.method, opts.threshold)
     else:
-        yb, yo = per["yb"].to_numpy(), per["yo"].to_numpy()
+        yb, yo = per_scene(sb), per_scene(so)
         rate_b = _interval(cluster_robust(yb, nk, conf), conf, "cluster-robust t")
         rate_o = _interval(cluster_robust(yo, nk, conf), conf, "cluster-robust t")
         diff = _interval(cluster_robust_difference(yb, yo, nk, conf), conf, "cluster-robust t")
@@ -366,28 +392,24 @@ def compare_pairing(
     trials (not a mean of p values). Clusters are scenes: (task, episode)."""
     opts = opts or TableOptions()
     f = pairing.frame
-    cluster_ids = (f["task"].astype(str) + "/" + f["episode"].astype(str)).to_numpy()
+    task_codes, tasks = pd.factorize(f["task"])
+    episodes = f["episode"].to_numpy(np.int64)
+    width = int(episodes.max()) + 1 if len(episodes) else 1
+    cluster_ids = task_codes.astype(np.int64) * width + episodes  # a code per (task, episode)
+    used = np.unique(cluster_ids)
+    names = np.empty(int(used.max()) + 1 if len(used) else 0, dtype=object)
+    names[used] = [f"{tasks[u // width]}/{u % width}" for u in used.tolist()]
+    sb_all, so_all = f["success_base"].to_numpy(bool), f["success_other"].to_numpy(bool)
+    by_task = np.argsort(task_codes, kind="stable")
+    bounds = np.searchsorted(task_codes[by_task], np.arange(len(tasks) + 1))
+    rows_of = {str(t): by_task[bounds[i] : bounds[i + 1]] for i, t in enumerate(tasks.tolist())}
     results = []
     for task in pairing.task_order:
-        rows = (f["task"] == task).to_numpy()
-        results.append(
-            _table(
-                task,
-                f["success_base"].to_numpy(bool)[rows],
-                f["success_other"].to_numpy(bool)[rows],
-                cluster_ids[rows],
-                opts,
-            )
-        )
+        rows = rows_of[task]
+        results.append(_table(task, sb_all[rows], so_all[rows], cluster_ids[rows], names, opts))
     adjusted = holm([r.p_value for r in results])
     results = [replace(r, p_holm=p) for r, p in zip(results, adjusted, strict=True)]
-    pooled = _table(
-        POOLED,
-        f["success_base"].to_numpy(bool),
-        f["success_other"].to_numpy(bool),
-        cluster_ids,
-        opts,
-    )
+    pooled = _table(POOLED, sb_all, so_all, cluster_ids, names, opts)
     return Comparison(run, tuple(results), pooled, pairing)
 
 
@@ -410,7 +432,7 @@ def stage_rows(
         reached = now
     overall = float(reached.sum() / len(sub))  # = the product of the chain
     success = float(sub[success_col].to_numpy(bool).mean())
-    tasks = tuple(dict.fromkeys(sub["task"])) if "task" in sub.columns else ()
+    tasks = tuple(sub["task"].unique()) if "task" in sub.columns else ()
     return StageRow(label, len(sub), tuple(rates), overall, success, tasks)
 
 
@@ -489,9 +511,13 @@ def compare_runs(
     stages = []
     names = stage_names(baseline.trials)
     if names and comparisons:
-        keys = set(comparisons[0].pairing.frame["key"])
+        keys = comparisons[0].pairing.frame["key"]
         for run in (baseline, *others):
-            row = stage_rows(run.label, run.trials[run.trials["key"].isin(keys)], names)
+            frame = run.trials
+            paired_all = run is baseline or run is others[0]  # keys come from this pairing
+            if not (paired_all and len(frame) == len(keys)):  # the baseline's paired trials
+                frame = frame[frame["key"].isin(keys)]
+            row = stage_rows(run.label, frame, names)
             if row is not None:
                 stages.append(row)
     return CompareReport(

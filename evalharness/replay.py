@@ -305,11 +305,17 @@ class _Recorder:
         if renderer is None:
             renderer = self.renderers[camera] = mujoco.Renderer(model, self.out.size, self.out.size)
         renderer.update_scene(data, camera)
-        return np.asarray(renderer.render())
+        for flag in _FAST:  # software GL on a CPU: ~6x the frame rate, at the cost of the looks
+            renderer.scene.flags[getattr(mujoco.mjtRndFlag, flag)] = 0
+        pixels = np.asarray(renderer.render())
+        return pixels[::-1] if getattr(self.env, "flip_cameras", False) else pixels
 
     def close(self) -> None:
         for renderer in self.renderers.values():
             renderer.close()
+
+
+_FAST = ("mjRND_SHADOW", "mjRND_REFLECTION", "mjRND_SKYBOX")
 
 
 class _Channels:

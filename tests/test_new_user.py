@@ -681,6 +681,15 @@ def _readme_block_commands(text, program):
     return commands
 
 
+def test_readme_test_command_is_the_one_ci_runs():
+    """The README's second Quick start command (install and test) is run verbatim by .ci/run."""
+    readme = (ROOT / "README.md").read_text()
+    command = next(
+        c for c in _readme_block_commands(readme, "python3") if "pytest" in c and "npm ci" in c
+    )
+    assert command in (ROOT / ".ci" / "run").read_text()
+
+
 def test_readme_commands_are_the_ones_that_made_the_committed_reports():
     readme = (ROOT / "README.md").read_text()
     reports = (ROOT / "reports" / "README.md").read_text()

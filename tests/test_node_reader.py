@@ -141,3 +141,59 @@ def test_fresh_run_file_read_by_mcap_core_agrees(tmp_path):
     assert len(node["trials"]) == len(written)
     assert {t["status"] for t in node["trials"]} == {"ok", "error", "timeout"}
     assert {t["success"] for t in node["trials"]} == {True, False}
+
+
+def _shape_problems(ours: dict[str, Any], theirs: dict[str, Any], where: str) -> list[str]:
+    """Fields of our schema missing from Foxglove's or of another type (recursively)."""
+    problems = []
+    consts = [o.get("const") for o in theirs.get("oneOf", [])]
+    if consts and all(isinstance(c, int) for c in consts) and ours.get("type") == "integer":
+        return []  # an enum (foxglove.LogLevel): declared as its integer type, which parsers take
+    if ours.get("type") != theirs.get("type"):
+        return [f"{where}: type {ours.get('type')!r}, Foxglove's {theirs.get('type')!r}"]
+    if ours.get("contentEncoding") != theirs.get("contentEncoding"):
+        problems.append(f"{where}: contentEncoding differs")
+    if ours.get("type") == "array":
+        return problems + _shape_problems(ours["items"], theirs["items"], where + "[]")
+    for name, field in ours.get("properties", {}).items():
+        if name not in theirs.get("properties", {}):
+            problems.append(f"{where}.{name}: not in Foxglove's schema")
+        else:
+            problems += _shape_problems(field, theirs["properties"][name], f"{where}.{name}")
+    return problems
+
+
+def test_replay_channels_use_foxglove_published_schemas():
+    """The replay file's foxglove.* schemas declare only fields of Foxglove's own published
+    JSON schemas (@foxglove/schemas 2.1.0), with the same types; and every replay schema passes
+    the viewer parser rules."""
+    from test_record_integrity import viewer_schema_problems
+
+    from evalharness.replay import SCHEMAS
+
+    names = [n.removeprefix("foxglove.") for n in SCHEMAS if n.startswith("foxglove.")]
+    proc = subprocess.run(
+        [_node(), str(NODE_DIR / "foxglove_schemas.mjs"), *names],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert proc.returncode == 0, proc.stderr
+    published = json.loads(proc.stdout)
+    assert set(published) == {"FrameTransforms", "CompressedImage", "Log"}
+    for name, theirs in published.items():
+        ours = SCHEMAS[f"foxglove.{name}"]
+        assert theirs["title"] == ours["title"]
+        assert _shape_problems(ours, theirs, name) == []
+    for name, schema in SCHEMAS.items():
+        assert viewer_schema_problems(schema) == [], name
+
+
+def test_a_replay_file_is_committed_and_read_by_mcap_core(committed):
+    replays = [p for p in committed if "replay" in p]
+    assert replays, "no committed replay file"
+    for rel in replays:
+        run = read_run(ROOT / rel)
+        assert "replay" in run.info and run.complete
+        assert committed[rel]["statistics_message_count"] == len(run.records)

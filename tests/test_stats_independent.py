@@ -93,9 +93,32 @@ def test_sign_flip_monte_carlo_is_seeded_and_close_to_exact():
     rng = np.random.default_rng(5)
     b, c = rng.integers(0, 6, size=14), rng.integers(0, 6, size=14)
     exact = sign_flip(b, c).p_value
-    mc = sign_flip(b, c, seed=7, exact_up_to=0)
-    assert mc.resamples > 0 and mc == sign_flip(b, c, seed=7, exact_up_to=0)
+    mc = sign_flip(b, c, seed=7, exact_up_to=0, exact=False)
+    assert mc.resamples > 0 and mc == sign_flip(b, c, seed=7, exact_up_to=0, exact=False)
     assert mc.p_value == pytest.approx(exact, abs=0.02)
+
+
+@pytest.mark.parametrize("alternative", ["two-sided", "greater", "less"])
+def test_sign_flip_convolution_is_the_exact_enumeration(alternative):
+    """Past 16 clusters the p value comes from the exact distribution of sum eps_k D_k by
+    convolution; on K <= 16 it must equal brute-force enumeration of all 2^K sign patterns (an
+    independent computation), and agree with random flips on a large K."""
+    rng = np.random.default_rng(11)
+    for k in (1, 2, 5, 9, 13, 16):
+        for _ in range(5):
+            b, c = rng.integers(0, 5, size=k), rng.integers(0, 5, size=k)
+            enumerated = sign_flip(b, c, alternative=alternative).p_value
+            convolved = sign_flip(b, c, alternative=alternative, exact_up_to=0).p_value
+            assert convolved == pytest.approx(enumerated, abs=1e-12), (k, b, c)
+    b, c = rng.integers(0, 4, size=300), rng.integers(0, 4, size=300)
+    b[:40] += 1  # a modest effect, so that the p value is not tiny
+    exact = sign_flip(b, c, alternative=alternative)
+    mc = sign_flip(b, c, alternative=alternative, exact=False, resamples=40_000, seed=3)
+    assert exact.resamples == 0 and exact.p_value == pytest.approx(mc.p_value, abs=0.01)
+    # 10^5 scenes: exact, in well under a second, without a 10^5 x 20000 sign matrix
+    b, c = rng.integers(0, 3, size=100_000), rng.integers(0, 3, size=100_000)
+    big = sign_flip(b, c, alternative=alternative)
+    assert 0 < big.p_value <= 1 and big.n_clusters == 100_000
 
 
 def test_auto_false_positive_rate_is_controlled():

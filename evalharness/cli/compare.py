@@ -48,15 +48,22 @@ def compare(
     Runs must come from the same suite, seed and trial set (see --allow-partial). Warnings
     (incomplete runs, dropped trials, untested tasks) go to stderr and into the report.
     """
+    import importlib
+
+    from evalharness.record.reader import read_runs
+
+    def load_statistics() -> None:  # while the files are read
+        importlib.import_module("evalharness.compare")
+
+    base, *rest = read_runs([baseline, *others], meanwhile=load_statistics)
+
     from evalharness.compare import compare_runs, report_warnings
     from evalharness.outputs import write_text
-    from evalharness.record.reader import read_run
     from evalharness.report.compare import render_report
 
-    base = read_run(baseline, records=False)
     report = compare_runs(
         base,
-        [read_run(p, records=False) for p in others],
+        rest,
         allow_partial,
         errors,
         method,

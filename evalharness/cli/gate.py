@@ -105,7 +105,7 @@ def gate(
     from evalharness.errors import EvalHarnessError
     from evalharness.gate import decide, junit_xml
     from evalharness.outputs import write_text
-    from evalharness.record.reader import read_run
+    from evalharness.record.reader import read_runs
     from evalharness.report.compare import render_markdown
 
     given = [*runs, *(p for p in (baseline_opt, candidate_opt) if p is not None)]
@@ -113,7 +113,7 @@ def gate(
         raise EvalHarnessError(
             "gate takes two run files: BASELINE CANDIDATE (or --baseline A --candidate B)"
         )
-    base, cand = read_run(given[0], records=False), read_run(given[1], records=False)
+    base, cand = read_runs([given[0], given[1]])
     report = compare_runs(
         base, [cand], allow_partial, errors, method, threshold, alpha, labels, inference
     )

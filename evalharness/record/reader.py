@@ -19,7 +19,7 @@ import hashlib
 import json
 import mmap
 import os
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
@@ -44,7 +44,7 @@ from evalharness.record.schema import (
 )
 from evalharness.scenarios import TrialKey, key_string, manifest_digest
 
-__all__ = ["BASE_COLUMNS", "Run", "read_run", "trial_key_string", "trials_frame"]
+__all__ = ["BASE_COLUMNS", "Run", "read_run", "read_runs", "trial_key_string", "trials_frame"]
 
 
 @dataclass(frozen=True)
@@ -147,6 +147,21 @@ def read_run(path: str | Path, *, records: bool = True) -> Run:
         if fh.read(len(mcapio.MAGIC)) != mcapio.MAGIC:
             raise EvalHarnessError(f"{where} is not an MCAP file")
         return _Reading(fh, size, path, where).run(records)
+
+
+def read_runs(
+    paths: list[Path], *, records: bool = False, meanwhile: Callable[[], object] | None = None
+) -> list[Run]:
+    """`read_run` of several files, two at a time in threads (file reads, CRCs and numpy
+    release the GIL), calling `meanwhile` (e.g. importing the statistics) while they are read:
+    what `compare` and `gate` use. Errors are raised in the order given."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        futures = [pool.submit(read_run, p, records=records) for p in paths]
+        if meanwhile is not None:
+            meanwhile()
+        return [f.result() for f in futures]
 
 
 class _Reading:

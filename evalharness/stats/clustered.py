@@ -22,7 +22,7 @@ Counts = Sequence[int] | NDArray[np.integer]  # per-cluster counts, shape (K,)
 class ClusteredResult:
     """statistic: chi-square (obuchowski, durkalski) or |sum D_k| (permutation).
     p_value: two-sided. method: which test. n_clusters: K. resamples: 0 for closed forms and
-    exact enumeration, else the number of random sign flips."""
+    exact permutation p values, else the number of random sign flips."""
 
     statistic: float
     p_value: float
@@ -74,10 +74,15 @@ def sign_flip(
     resamples: int = 20_000,
     exact_up_to: int = 16,
     alternative: str = "two-sided",
+    exact: bool = True,
 ) -> ClusteredResult:
     """Cluster sign-flip permutation test of sum D_k = 0: under H0 each cluster's D_k is
-    symmetric about 0. Exact enumeration of all 2^K flips when K <= exact_up_to, else
-    `resamples` random flips from a generator seeded with `seed` (p = (hits + 1)/(R + 1)).
+    symmetric about 0. The p value is exact: enumeration of all 2^K flips when K <= exact_up_to,
+    else the exact distribution of sum eps_k D_k by convolution (the D_k are integers: the
+    clusters with |D_k| = v contribute v (2 Binomial(m_v, 1/2) - m_v)), which costs
+    O(sum |D_k| log) whatever K, so a study of 10^5 scenes is as exact as one of 10.
+    exact=False (or non-integer D_k): `resamples` random flips from a generator seeded with
+    `seed` (p = (hits + 1)/(R + 1)).
     alternative: "two-sided" (|sum|), "greater" (H1 sum D_k > 0: A better) or "less"."""
     dk = _arrays(b, c)
     k = len(dk)
@@ -94,26 +99,43 @@ def sign_flip(
         signs = 1 - 2 * ((np.arange(2**k)[:, None] >> np.arange(k)) & 1)
         p = float(np.mean(stat(signs @ dk) >= observed - 1e-9))
         return ClusteredResult(observed, p, "sign-flip", k)
+    if exact and np.all(dk == np.round(dk)):
+        values, pmf = _flip_distribution(np.abs(dk).astype(np.int64))
+        tail = float(np.sum(pmf[stat(values.astype(float)) >= observed - 1e-9]))
+        floor = (1.0 if sign else 2.0) * 0.5 ** np.count_nonzero(dk)  # the most extreme outcome
+        return ClusteredResult(observed, min(1.0, max(tail, floor)), "sign-flip", k)
     rng = np.random.Generator(np.random.PCG64(seed))
-    signs = rng.choice(np.array([-1.0, 1.0]), size=(resamples, k))
-    hits = int(np.sum(stat(signs @ dk) >= observed - 1e-9))
+    hits = 0
+    block = max(1, min(resamples, 50_000_000 // max(k, 1)))  # bounded memory
+    for start in range(0, resamples, block):
+        signs = rng.choice(np.array([-1.0, 1.0]), size=(min(block, resamples - start), k))
+        hits += int(np.sum(stat(signs @ dk) >= observed - 1e-9))
     return ClusteredResult(observed, (hits + 1) / (resamples + 1), "sign-flip", k, resamples)
 
 
-def sign_flip_min_p(
-    n_clusters: int,
-    alternative: str = "two-sided",
-    resamples: int = 20_000,
-    exact_up_to: int = 16,
-) -> float:
+def _flip_distribution(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(values, probabilities) of sum eps_k a_k for independent fair signs eps_k and integers
+    a_k >= 0: a convolution, per distinct value v (m_v of them), of v (2 Bin(m_v, 1/2) - m_v)."""
+    from scipy.signal import fftconvolve
+
+    a = a[a != 0]
+    pmf = np.ones(1)
+    for v, m in zip(*np.unique(a, return_counts=True), strict=True):
+        kernel = np.zeros(2 * int(v) * int(m) + 1)
+        kernel[:: 2 * int(v)] = stats.binom.pmf(np.arange(m + 1), m, 0.5)
+        small = len(pmf) * len(kernel) < 4_000_000
+        pmf = np.convolve(pmf, kernel) if small else np.clip(fftconvolve(pmf, kernel), 0, None)
+    half = (len(pmf) - 1) // 2
+    return np.arange(-half, half + 1), pmf
+
+
+def sign_flip_min_p(n_clusters: int, alternative: str = "two-sided") -> float:
     """The smallest p the sign-flip test can give with K clusters (all D_k of one sign):
-    2 / 2^K two-sided, 1 / 2^K one-sided (exact enumeration), 1/(R + 1) with random flips.
+    2 / 2^K two-sided, 1 / 2^K one-sided (the test is exact for every K).
     With 5 scenes it is 1/16 = 0.0625: no outcome reaches alpha = 0.05."""
     if n_clusters <= 0:
         return 1.0
-    if n_clusters > exact_up_to:
-        return 1 / (resamples + 1)
-    return min(1.0, (2.0 if alternative == "two-sided" else 1.0) / 2**n_clusters)
+    return min(1.0, (2.0 if alternative == "two-sided" else 1.0) * 0.5**n_clusters)
 
 
 def cluster_robust(

@@ -38,7 +38,8 @@ class TaskEnv(Protocol):
     """One task's env, reused across the trials a worker runs.
 
     Optional, for `evalharness replay`: ``mujoco() -> (MjModel, MjData)`` (camera frames and
-    simulation time) and ``poses(obs) -> {name: (xyz, quaternion xyzw)}`` (frame transforms)."""
+    simulation time), ``poses(obs) -> {name: (xyz, quaternion xyzw)}`` (frame transforms) and
+    ``flip_cameras`` (True: camera images are upside down as MuJoCo renders them)."""
 
     instruction: str
     action_low: np.ndarray

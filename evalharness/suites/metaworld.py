@@ -99,6 +99,10 @@ class MetaWorldTaskEnv:
             stages["grasped"] = bool(info["grasp_success"])
         return StepResult(obs, bool(info["success"]), stages)
 
+    # Meta-World's cameras were authored for mujoco-py, whose images came out bottom-up: rendered
+    # correctly they are upside down, so replay flips them (corner..corner4 look right then).
+    flip_cameras = True
+
     def mujoco(self) -> tuple[Any, Any]:
         """The MuJoCo model and data (read-only use: replay renders cameras and reads time)."""
         return self._env.model, self._env.data

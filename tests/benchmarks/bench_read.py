@@ -8,7 +8,7 @@ with the real writer (one chunk per trial, flushed), then measures, side by side
 * reading one file with every message decoded (records=True, the path of a file without its
   table, e.g. an interrupted one), extrapolated from a 10^5-trial prefix file.
 
-Usage: python tests/benchmarks/bench_read.py [--trials N] [--dir DIR]
+Usage: python tests/benchmarks/bench_read.py [--trials N] [--dir DIR [--reuse]]
 """
 
 from __future__ import annotations
@@ -85,17 +85,21 @@ def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--trials", type=int, default=1_000_000)
     parser.add_argument("--dir", type=Path, default=None)
+    parser.add_argument("--reuse", action="store_true", help="keep the files of an earlier run")
     args = parser.parse_args()
     tmp = args.dir or Path(tempfile.mkdtemp(prefix="evalharness-bench-read-"))
     tmp.mkdir(parents=True, exist_ok=True)
     text = scenario_text(args.trials)
     a, b = tmp / "a.mcap", tmp / "b.mcap"
-    start = time.perf_counter()
-    n = write(a, text, 0.60, 1)
-    write(b, text, 0.62, 2)
-    print(
-        f"wrote 2 x {n} trials in {time.perf_counter() - start:.0f} s ({a.stat().st_size >> 20} MiB each)"
-    )
+    n = parse_scenario(text, "bench.toml").n_trials
+    if args.reuse and all(p.exists() and read_run(p, records=False).complete for p in (a, b)):
+        print(f"reusing {a} and {b}")
+    else:
+        start = time.perf_counter()
+        write(a, text, 0.60, 1)
+        write(b, text, 0.62, 2)
+        took = time.perf_counter() - start
+        print(f"wrote 2 x {n} trials in {took:.0f} s ({a.stat().st_size >> 20} MiB each)")
 
     start = time.perf_counter()
     proc = subprocess.run(
@@ -109,7 +113,9 @@ def main() -> None:
         sys.exit(f"compare failed: {proc.stderr}")
 
     small = tmp / "small.mcap"
-    m = write(small, scenario_text(min(n, 100_000)), 0.6, 3)
+    m = parse_scenario(scenario_text(min(n, 100_000)), "bench.toml").n_trials
+    if not (args.reuse and small.exists()):
+        write(small, scenario_text(min(n, 100_000)), 0.6, 3)
     start = time.perf_counter()
     read_run(small)
     decoded = (time.perf_counter() - start) * n / m
