@@ -362,7 +362,8 @@ def _table(
         rate_b = _interval(cluster_robust(yb, nk, conf), conf, "cluster-robust t")
         rate_o = _interval(cluster_robust(yo, nk, conf), conf, "cluster-robust t")
         diff = _interval(cluster_robust_difference(yb, yo, nk, conf), conf, "cluster-robust t")
-        p, how, low = clustered[2].p_value, "sign-flip", sign_flip_min_p(len(bk))
+        p, how = clustered[2].p_value, "sign-flip"
+        low = sign_flip_min_p(int(np.count_nonzero(bk - ck)))  # a scene with D_k = 0 cannot help
     return TableResult(
         task,
         a,

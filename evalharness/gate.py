@@ -76,7 +76,7 @@ def _p(t: TableResult, require: str, alternative: str, threshold: int) -> tuple[
 def _min_p(t: TableResult, alternative: str, threshold: int) -> float:
     sides = "two-sided" if alternative == "two-sided" else "greater"
     if t.inference == "population":
-        return sign_flip_min_p(t.n_clusters, sides)
+        return sign_flip_min_p(_informative(t), sides)  # scenes with D_k = 0 cannot help
     return smallest_p(t.b + t.c, t.mcnemar.requested, threshold, sides)
 
 
@@ -100,9 +100,10 @@ def underpowered(
     if t.inference == "population":
         need = next(k for k in range(1, 64) if _min_flip(k, alternative) < alpha)
         return (
-            f"UNDERPOWERED: {t.task} has {t.n_clusters} scenes; the sign-flip test's smallest p"
-            f" with {t.n_clusters} is {low:.4g} >= alpha={alpha}, so no {what} about new scenes"
-            f" (at least {need} scenes are needed)"
+            f"UNDERPOWERED: {t.task} has {t.n_clusters} scenes, {_informative(t)} with a"
+            f" paired difference; the sign-flip test's smallest p with {_informative(t)} is"
+            f" {low:.4g} >= alpha={alpha}, so no {what} about new scenes (at least {need} scenes"
+            " with a difference are needed)"
         )
     n = t.b + t.c
     sides = "two-sided" if alternative == "two-sided" else "greater"
@@ -118,6 +119,11 @@ def underpowered(
         f"UNDERPOWERED: {t.task} has {why}, so no {what} (at least {need} discordant pairs are"
         " needed; run more trials, see `evalharness plan`)"
     )
+
+
+def _informative(t: TableResult) -> int:
+    """Scenes whose paired difference D_k is not 0 (the others cannot move the sign-flip)."""
+    return sum(b != c for b, c in zip(t.cluster_b, t.cluster_c, strict=True))
 
 
 def _min_flip(k: int, alternative: str) -> float:

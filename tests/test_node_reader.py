@@ -98,9 +98,12 @@ def check_agrees(node: dict[str, Any], path: Path) -> None:
         assert int(t["scene_seed"]) == r["scene_seed"], (where, t["key"])
         assert int(t["noise_seed"]) == r["noise_seed"], (where, t["key"])
         assert (t["status"], t["success"]) == (r["status"], r["success"]), (where, t["key"])
-    if node["schema_version"] >= 2:  # a readable timeline: one second per planned trial
+    if node["schema_version"] >= 2:
         times = [int(t["log_time"]) for t in trials]
-        assert all(t % 1_000_000_000 == 0 for t in times), where
+        if "replay" in run.info:  # trials one after another, on simulation time
+            assert times == sorted(times), where
+        else:  # a readable timeline: one second per planned trial
+            assert all(t % 1_000_000_000 == 0 for t in times), where
         assert len(set(times)) == len(times), where
         assert node["data_section_crc"] and node["data_section_crc_ok"] is True, where
         assert [t["sequence"] for t in trials] == list(range(len(trials))), where

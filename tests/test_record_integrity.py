@@ -236,3 +236,69 @@ def test_v2_messages_validate_against_their_schema(tmp_path):
         assert set(TRIAL_SCHEMA["required"]) <= set(m)
         assert [s["name"] for s in m["stages"]] == ["grasped"]
         assert ("error" in m) == (m["status"] != "ok")
+
+
+def test_a_damaged_step_chunk_of_a_replay_file_loses_no_trial(tmp_path, cli):
+    replay = ROOT / "reports" / "replay-early-fusion" / "epoch_20-button-press-0-1.mcap"
+    with open(replay, "rb") as fh:
+        reader = make_reader(fh)
+        summary = reader.get_summary()
+        assert summary is not None
+        step_channels = {i for i, c in summary.channels.items() if c.topic.startswith("/replay/")}
+        index = next(
+            c for c in summary.chunk_indexes if set(c.message_index_offsets) <= step_channels
+        )
+    bad = damage(replay, index.chunk_start_offset + index.chunk_length - 10, tmp_path / "r.mcap")
+    run = read_run(bad)
+    assert run.damaged == 0 and len(run.trials) == 1 and not run.complete
+    assert "unreadable" in (run.problem or "")
+    checked = cli("inspect", "--check", "--json", str(bad))  # --check holds in every mode
+    assert checked.returncode == 2 and '"damaged": 0' in checked.stdout
+
+
+def test_unclosed_file_with_a_damaged_length_field_resyncs_to_the_next_chunk(tmp_path):
+    good = twenty(tmp_path / "good.mcap", close=False)
+    offset, _ = chunk_offsets(twenty(tmp_path / "indexed.mcap"))[5]
+    data = bytearray(good.read_bytes())
+    data[offset + 8] ^= 0x40  # the high byte of the chunk's length: it now runs past the end
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(bytes(data))
+    run = read_run(bad)
+    assert len(run.trials) == 19 and run.damaged == 1
+    assert "twenty/reach-v3/1/1" not in set(run.trials["key"])
+
+
+def test_compressed_chunks_read_the_same(tmp_path):
+    """A run file recompressed by another tool (zstd chunks, e.g. `mcap compress`) reads the
+    same trials."""
+    from mcap.writer import CompressionType, Writer
+
+    good = twenty(tmp_path / "good.mcap")
+    out = tmp_path / "zstd.mcap"
+    with open(good, "rb") as fh, open(out, "wb") as dst:
+        reader = make_reader(fh)
+        writer = Writer(dst, compression=CompressionType.ZSTD, chunk_size=4096)
+        header = reader.get_header()
+        writer.start(profile=header.profile, library="test recompress")
+        for meta in reader.iter_metadata():
+            writer.add_metadata(meta.name, meta.metadata)
+        for att in reader.iter_attachments():
+            writer.add_attachment(att.create_time, att.log_time, att.name, att.media_type, att.data)
+        ids: dict[int, int] = {}
+        for schema, channel, message in reader.iter_messages(log_time_order=False):
+            if channel.id not in ids:
+                sid = writer.register_schema(schema.name, schema.encoding, schema.data)
+                ids[channel.id] = writer.register_channel(
+                    channel.topic, channel.message_encoding, sid
+                )
+            writer.add_message(
+                ids[channel.id],
+                message.log_time,
+                message.data,
+                message.publish_time,
+                message.sequence,
+            )
+        writer.finish()
+    run = read_run(out)
+    assert run.complete and run.damaged == 0
+    pd.testing.assert_frame_equal(run.trials, read_run(good).trials)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import click
 
@@ -44,11 +45,12 @@ def inspect_cmd(path: Path, as_json: bool, repair: Path | None, check: bool) -> 
         copy_run(run, repair).close()
         lost = f", lost {run.damaged} (unreadable)" if run.damaged else ""
         click.echo(f"wrote {repair}: kept {len(run.records)} trials{lost} from {path}")
-        if run.damaged or run.missing:
+        if run.missing:
             click.echo(
-                f"{run.missing + run.damaged} planned trials are not in the copy:"
+                f"{run.missing} planned trials are not in the copy:"
                 " rerun its command with --out set to the copy and --resume to record them"
             )
+        _check(run, path, check)
         return
     if as_json:
         click.echo(
@@ -65,6 +67,7 @@ def inspect_cmd(path: Path, as_json: bool, repair: Path | None, check: bool) -> 
                 indent=2,
             )
         )
+        _check(run, path, check)
         return
     info = run.info
     pol, suite = info["policy"], info["suite"]
@@ -98,5 +101,12 @@ def inspect_cmd(path: Path, as_json: bool, repair: Path | None, check: bool) -> 
         click.echo(render_summary(summarize(frame_outcomes(run.trials), suite.get("tasks", []))))
         for line in format_error_groups(error_groups(run.records)):
             click.echo(line)
+    _check(run, path, check)
+
+
+def _check(run: Any, path: Path, check: bool) -> None:
+    """--check: exit 2 unless the file was closed cleanly and nothing in it is damaged."""
+    from evalharness.errors import EvalHarnessError
+
     if check and not run.complete:
         raise EvalHarnessError(f"{path}: {run.state()}")

@@ -149,8 +149,15 @@ def frame_from_npz(data: bytes) -> tuple[pd.DataFrame, int]:
         with np.load(io.BytesIO(data), allow_pickle=False) as z:
             meta = json.loads(bytes(z["meta"]))
             arrays = {name: z[name] for name in z.files if name != "meta"}
-    except (OSError, KeyError, EOFError, json.JSONDecodeError) as exc:
+    except (OSError, KeyError, EOFError, ValueError) as exc:
         raise ValueError(f"unreadable trial table ({exc})") from None
+    try:
+        return _table_frame(meta, arrays)
+    except (KeyError, IndexError, TypeError, ValueError) as exc:
+        raise ValueError(f"malformed trial table ({type(exc).__name__}: {exc})") from None
+
+
+def _table_frame(meta: dict[str, Any], arrays: dict[str, np.ndarray]) -> tuple[pd.DataFrame, int]:
     n = int(meta["n"])
     if meta.get("version") != TABLE_VERSION or any(
         a.shape[-1] != n for a in arrays.values() if a.ndim

@@ -165,8 +165,10 @@ def parse_attachment(buf: Any, start: int, end: int) -> tuple[str, bytes]:
     return name, bytes(buf[data_start : data_start + size])
 
 
-def chunk_records(buf: Any, start: int, end: int, check_crc: bool = True) -> tuple[int, int]:
-    """(records start, records end) of an uncompressed Chunk record body, CRC verified."""
+def chunk_records(buf: Any, start: int, end: int, check_crc: bool = True) -> tuple[Any, int, int]:
+    """(buffer, records start, records end) of a Chunk record body, CRC verified; the buffer is
+    `buf` itself, or the decompressed records of a compressed chunk (zstd, lz4: e.g. after
+    `mcap compress`; evalharness writes uncompressed chunks)."""
     c = _Cursor(buf, start, end)
     c.u64(), c.u64()  # message start / end time
     size = c.u64()  # uncompressed size
@@ -174,23 +176,41 @@ def chunk_records(buf: Any, start: int, end: int, check_crc: bool = True) -> tup
     compression = c.string()
     length = c.u64()
     first = c.take(length)
+    data: Any = buf
     if compression:
-        raise Damaged(f"compressed chunk ({compression}): run files are written uncompressed")
+        data = _decompress(compression, bytes(buf[first : first + length]), size)
+        first, length = 0, len(data)
     if length != size:
         raise Damaged("chunk size mismatch")
-    if check_crc and crc and zlib.crc32(memoryview(buf)[first : first + length]) != crc:
+    if check_crc and crc and zlib.crc32(memoryview(data)[first : first + length]) != crc:
         raise Damaged("chunk CRC mismatch")
-    return first, first + length
+    return data, first, first + length
 
 
-def message_index_count(buf: Any, start: int, end: int) -> int:
-    """Entries of a MessageIndex record body (one per message of its channel in the chunk)."""
+def _decompress(compression: str, data: bytes, size: int) -> bytes:
+    try:
+        if compression == "zstd":
+            import zstandard
+
+            return zstandard.ZstdDecompressor().decompress(data, max_output_size=size)
+        if compression == "lz4":
+            import lz4.frame
+
+            return bytes(lz4.frame.decompress(data))
+    except Exception as exc:
+        raise Damaged(f"{compression} chunk does not decompress ({type(exc).__name__})") from None
+    raise Damaged(f"unknown chunk compression {compression!r}")
+
+
+def message_index_count(buf: Any, start: int, end: int) -> tuple[int, int]:
+    """(channel id, entries) of a MessageIndex record body: one entry per message of that
+    channel in the chunk."""
     c = _Cursor(buf, start, end)
-    c.u16()
+    channel = c.u16()
     size = c.u32()
     if c.pos + size > end or size % 16:
         raise Damaged("bad message index")
-    return size // 16
+    return channel, size // 16
 
 
 @dataclass(frozen=True)

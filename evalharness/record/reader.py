@@ -58,8 +58,8 @@ class Run:
         damaged.
     problem: what is wrong with the file (truncation, corruption), or None.
     damaged: trials the file holds but that cannot be read (a damaged chunk, a gap in the
-        ``sequence`` numbers, fewer trials than the summary counts). Trials never written (an
-        interrupted run) are `missing`, not damaged.
+        ``sequence`` numbers, fewer trials than the summary counts). `missing` counts every
+        planned trial not read: never written (an interrupted run) or damaged.
     records: the decoded trials in file order (empty when read with ``records=False``).
     """
 
@@ -89,7 +89,8 @@ class Run:
 
     @property
     def missing(self) -> int:
-        """Planned trials not recorded (an interrupted or stopped run, resumable)."""
+        """Planned trials not read: not recorded (an interrupted or stopped run) or damaged;
+        --resume runs them."""
         return max(0, self.planned - len(self.trials))
 
     def state(self) -> str:
@@ -203,14 +204,14 @@ class _Reading:
                 f"{self.where}: no readable run metadata (not a run file, or damaged)"
             )
         scenario_text, manifest = _checked_attachments(self.attachments, self.info, self.where)
-        damaged = self.lost
-        if self.sequences:
-            gaps = max(self.sequences) + 1 - len(set(self.sequences))
-            damaged = max(damaged, gaps)
+        gaps = max(self.sequences) + 1 - len(set(self.sequences)) if self.sequences else 0
+        if frame is not None:
+            damaged = 0
+        elif self._expected is not None:  # the summary counts the trial messages written
+            damaged = max(self._expected - len(self.sequences), gaps)
+        else:
+            damaged = max(self.lost, gaps)
         if frame is None:
-            expected = self._expected
-            if expected is not None:
-                damaged = max(damaged, expected - len(self.columns.ints["steps"]))
             frame = self.columns.frame()
         if damaged and not any("unreadable" in p for p in self.problems):
             self.problems.append(f"{damaged} trials unreadable")
@@ -279,6 +280,7 @@ class _Reading:
         key = trial_key_string(data)
         if key in self.seen:
             self.problems.append(f"duplicate trial {key} (the copy is ignored)")
+            self.sequences.append(message.sequence)  # read, not lost
             return True
         self.seen.add(key)
         self.records.append(data)
@@ -288,16 +290,16 @@ class _Reading:
 
     def _chunk(self, buf: Any, start: int, end: int, check_crc: bool = True) -> int:
         """Read the trials of one chunk body; returns the messages it held that were invalid."""
-        first, last = mcapio.chunk_records(buf, start, end, check_crc)
-        inner = list(mcapio.records(buf, first, last))  # all or nothing: Damaged propagates
+        data, first, last = mcapio.chunk_records(buf, start, end, check_crc)
+        inner = list(mcapio.records(data, first, last))  # all or nothing: Damaged propagates
         bad = 0
         for _, opcode, body, body_end in inner:
             if opcode == mcapio.OP_CHANNEL:
-                channel_id, topic = mcapio.parse_channel(buf, body, body_end)
+                channel_id, topic = mcapio.parse_channel(data, body, body_end)
                 if topic == TRIAL_TOPIC:
                     self.trial_channels.add(channel_id)
             elif opcode == mcapio.OP_MESSAGE:
-                bad += not self._message(mcapio.parse_message(buf, body, body_end))
+                bad += not self._message(mcapio.parse_message(data, body, body_end))
         return bad
 
     # -- a closed file: through the summary ----------------------------------------------------
@@ -341,7 +343,7 @@ class _Reading:
         chunks: list[tuple[int, ...]] = []
         if summary.chunks is not None:
             chunks = sorted(map(tuple, summary.chunks.tolist()))
-        for offset, length, index_offset, index_length in chunks:
+        for offset, length, index_offset, _ in chunks:
             try:
                 body, end = mcapio.record_at(buf, offset, mcapio.OP_CHUNK, limit)
                 if end != offset + length:
@@ -349,45 +351,52 @@ class _Reading:
                 self.lost += self._chunk(buf, body, end, check_crc=not data_ok)
             except Damaged as exc:
                 self.problems.append(f"chunk at offset {offset} unreadable ({exc})")
-                self.lost += self._count_lost(buf, index_offset, index_length, limit)
+                self.lost += self._count_lost(buf, index_offset, limit)
         return None
 
-    def _count_lost(self, buf: Any, offset: int, length: int, limit: int) -> int:
-        """Trial messages of a damaged chunk, from its message index (1 if that is gone too:
-        a run file's chunk holds one trial)."""
+    def _count_lost(self, buf: Any, offset: int, limit: int) -> int:
+        """Trial messages of a damaged chunk, from its message index (0 for another channel's
+        chunk; 1 if the index is gone too: a run file's trial chunk holds one trial)."""
         try:
             body, end = mcapio.record_at(buf, offset, mcapio.OP_MESSAGE_INDEX, limit)
-            return mcapio.message_index_count(buf, body, end)
+            channel, count = mcapio.message_index_count(buf, body, end)
         except (Damaged, OverflowError):
             return 1
+        return count if channel in self.trial_channels else 0
 
     # -- a file without a valid summary: in file order -----------------------------------------
 
     def _stream(self, buf: Any) -> None:
         pos = self.header_end
         size = self.size
-        expect_index_for_damaged = False
+        damaged_chunk = False  # the last chunk was unreadable: its message index tells the loss
         while pos < size:
-            if pos + 9 > size:
-                self.problems.append(f"file is truncated after {len(self.records)} trials")
+            if pos + len(mcapio.MAGIC) == size and buf[pos:size] == mcapio.MAGIC:
                 return
             try:
                 body, end = _record_bounds(buf, pos, size)
             except Damaged:
-                if buf[pos : pos + len(mcapio.MAGIC)] == mcapio.MAGIC and pos + 8 == size:
+                found = self._resync(buf, pos + 1)
+                if found is None:
+                    self.problems.append(
+                        f"file is truncated or damaged after {len(self.records)} trials"
+                    )
                     return
-                self.problems.append(
-                    f"file is truncated or damaged after {len(self.records)} trials"
-                )
-                return
+                self.problems.append(f"damaged record at offset {pos}; skipped to {found}")
+                self.lost += 1 if not damaged_chunk else 0
+                damaged_chunk, pos = False, found
+                continue
             opcode = buf[pos]
             try:
                 if opcode == mcapio.OP_CHUNK:
-                    expect_index_for_damaged = False
+                    damaged_chunk = False
                     self.lost += self._chunk(buf, body, end)
-                elif opcode == mcapio.OP_MESSAGE_INDEX and expect_index_for_damaged:
-                    self.lost += mcapio.message_index_count(buf, body, end) - 1
-                    expect_index_for_damaged = False
+                elif opcode == mcapio.OP_MESSAGE_INDEX and damaged_chunk:
+                    channel, count = mcapio.message_index_count(buf, body, end)
+                    if channel not in self.trial_channels:
+                        count = 0
+                    self.lost += count - 1  # 1 was counted when the chunk failed
+                    damaged_chunk = False
                 elif opcode == mcapio.OP_MESSAGE:
                     if not self._message(mcapio.parse_message(buf, body, end)):
                         self.lost += 1
@@ -407,13 +416,33 @@ class _Reading:
                 if opcode == mcapio.OP_CHUNK:  # skip it; its message index tells the loss
                     self.problems.append(f"chunk at offset {pos} unreadable ({exc})")
                     self.lost += 1
-                    expect_index_for_damaged = True
+                    damaged_chunk = True
                 else:
                     self.problems.append(f"record at offset {pos} unreadable ({exc})")
             pos = end
 
+    def _resync(self, buf: Any, start: int) -> int | None:
+        """The offset of the next intact chunk after a damaged length field (a chunk whose
+        length, layout and CRC all check), or None."""
+        pos = start
+        while True:
+            pos = buf.find(bytes([mcapio.OP_CHUNK]), pos, self.size)
+            if pos < 0:
+                return None
+            try:
+                body, end = _record_bounds(buf, pos, self.size)
+                if body + 28 > end or not int.from_bytes(buf[body + 24 : body + 28], "little"):
+                    raise Damaged("no CRC to trust")  # a chunk found by search must check
+                mcapio.chunk_records(buf, body, end)
+            except (Damaged, OverflowError, ValueError):
+                pos += 1
+                continue
+            return pos
+
 
 def _record_bounds(buf: Any, pos: int, size: int) -> tuple[int, int]:
+    if pos + 9 > size:
+        raise Damaged("truncated record header")
     length = int.from_bytes(buf[pos + 1 : pos + 9], "little")
     if pos + 9 + length > size:
         raise Damaged("record runs past the end of the file")

@@ -108,15 +108,16 @@ class MetaWorldTaskEnv:
         return self._env.model, self._env.data
 
     def poses(self, obs: Any) -> dict[str, tuple[Any, Any]]:
-        """Poses (position, quaternion x y z w) of the hand, the object and the goal, as the
-        observation reports them (Meta-World's layout: hand 0:3, object 4:7 + quaternion 7:11
-        (MuJoCo's w x y z), goal 36:39; the hand's orientation is fixed)."""
+        """Poses (position, quaternion x y z w) of the hand (its MuJoCo body), the object and the
+        goal (positions from the observation: hand 0:3, object 4:7, goal 36:39). The object's
+        frame has no rotation: Meta-World's tasks fill the observation's quaternion in two
+        conventions (MuJoCo's w x y z, or scipy's x y z w), so it cannot be read uniformly."""
         o = np.asarray(obs, dtype=np.float64)
-        w, x, y, z = o[7:11]
-        quat = (x, y, z, w) if abs(w) + abs(x) + abs(y) + abs(z) > 0 else (0.0, 0.0, 0.0, 1.0)
-        out = {"hand": (o[0:3], (0.0, 0.0, 0.0, 1.0)), "object": (o[4:7], quat)}
+        w, x, y, z = (float(v) for v in self._env.data.body("hand").xquat)
+        identity = (0.0, 0.0, 0.0, 1.0)
+        out = {"hand": (o[0:3], (x, y, z, w)), "object": (o[4:7], identity)}
         if o.shape[0] >= 39 and np.any(o[36:39]):
-            out["goal"] = (o[36:39], (0.0, 0.0, 0.0, 1.0))
+            out["goal"] = (o[36:39], identity)
         return out
 
     def metrics(self) -> dict[str, float]:
