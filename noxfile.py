@@ -10,7 +10,11 @@ TEST_PLUGIN = "tests/plugins/evalharness-testplugin"
 def tests(session: nox.Session) -> None:
     """The test suite on real simulators (what CI runs)."""
     session.install(
-        "torch==2.13.0", "-e", ".[metaworld,robosuite,learned,plot,test]", "-e", TEST_PLUGIN
+        "torch==2.13.0",
+        "-e",
+        ".[metaworld,robosuite,learned,plot,replay,ray,test]",
+        "-e",
+        TEST_PLUGIN,
     )
     session.run("npm", "ci", "--silent", "--prefix", "tests/node", external=True)
     session.run("python", "-m", "pytest", "-q", *session.posargs)
@@ -32,8 +36,9 @@ def typecheck(session: nox.Session) -> None:
 @nox.session
 def bench(session: nox.Session) -> None:
     """Throughput ratios measured side by side (not timed unit tests)."""
-    session.install("torch==2.13.0", "-e", ".[metaworld,learned]")
+    session.install("torch==2.13.0", "-e", ".[metaworld,learned,ray]")
     session.run("python", "tests/benchmarks/bench_throughput.py", *session.posargs)
     session.run("python", "tests/benchmarks/bench_service.py")
     session.run("python", "tests/benchmarks/bench_sequential.py")
     session.run("python", "tests/benchmarks/bench_read.py")
+    session.run("python", "tests/benchmarks/bench_ray.py")

@@ -22,7 +22,7 @@ from evalharness.outputs import ensure_dir
 from evalharness.policies.loader import close_quietly, policy_identity, policy_modules
 from evalharness.record.reader import Run, read_run
 from evalharness.record.reader import trial_key_string as key_string_of
-from evalharness.record.schema import SEQUENTIAL_METADATA
+from evalharness.record.schema import EXECUTION_METADATA, SEQUENTIAL_METADATA
 from evalharness.record.writer import RunWriter, copy_run
 from evalharness.rollout import OK, TrialRecord
 from evalharness.scenarios import Scenario, Trial, key_string
@@ -67,6 +67,8 @@ class RunConfig:
     sequential_against: Path | None = None  # stop early validly (see sequential.py)
     sequential_alpha: float = 0.05
     max_trials: int | None = None
+    executor: str = "local"  # or "ray" (executors/ray.py)
+    ray_address: str | None = None
 
 
 __all__ = ["RunFailed", "RunInterrupted"]  # raised by execute(); defined in errors.py
@@ -178,7 +180,7 @@ class PreparedRun:
     cfg: RunConfig
     trials: list[Trial]
     info: dict[str, Any]
-    executor: LocalExecutor
+    executor: Any  # LocalExecutor or executors.ray.RayExecutor
     planned: int
     previous: Run | None = None
     service: LocalService | None = None
@@ -290,7 +292,7 @@ def prepare(cfg: RunConfig) -> PreparedRun:
         )
     trials = cfg.scenario.trials(cfg.repeat)
     service = None
-    executor = None
+    executor: Any = None
     try:
         if cfg.policy_service:  # the policy is built once, in its own process
             service = start_local_service(
@@ -307,7 +309,18 @@ def prepare(cfg: RunConfig) -> PreparedRun:
                 cfg.scenario.adapter, cfg.policy, cfg.checkpoint, dict(cfg.policy_args)
             )
             preload = [*adapter_modules(cfg.scenario.adapter), *policy_modules(cfg.policy)]
-        executor = LocalExecutor(spec, cfg.workers, cfg.trial_timeout, preload=preload)
+        if cfg.executor == "ray":
+            if cfg.policy_service:
+                raise EvalHarnessError(
+                    "--policy-service with --executor ray is not available: serve the policy"
+                    " with `evalharness serve` on a host the workers reach, and pass --policy"
+                    " remote:HOST:PORT"
+                )
+            from evalharness.executors.ray import RayExecutor
+
+            executor = RayExecutor(spec, cfg.workers, cfg.trial_timeout, cfg.ray_address)
+        else:
+            executor = LocalExecutor(spec, cfg.workers, cfg.trial_timeout, preload=preload)
         executor.start(len(trials))  # workers start up while the inputs are validated here
         suite = load_adapter(cfg.scenario.adapter)
         check_tasks(suite, cfg.scenario.task_names, cfg.scenario.name)
@@ -429,6 +442,9 @@ def execute(
         finally:
             if prepared.service is not None:
                 prepared.service.stop()
+            describe = getattr(prepared.executor, "execution_info", None)
+            if callable(describe):  # e.g. Ray: workers lost and trials run again
+                writer.add_metadata(EXECUTION_METADATA, describe())
     return records
 
 

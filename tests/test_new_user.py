@@ -173,6 +173,28 @@ def _bad_invocations(tmp_path):
     run = ["run", "--policy", "plugin:oracle", "--suite", "smoke", "--quiet"]
     rows = {
         "run": [
+            ["run", "--policy", "plugin:oracle", "--suite", "smoke", "--executor", "spark"],
+            [
+                "run",
+                "--policy",
+                "plugin:oracle",
+                "--suite",
+                "smoke",
+                "--executor",
+                "ray",
+                "--policy-service",
+            ],
+            ["run", "--policy", "plugin:oracle", *SMOKE, "--executor", "ray", "--ray-address", "x"],
+            [
+                "run",
+                "--policy",
+                "plugin:oracle",
+                *SMOKE,
+                "--executor",
+                "ray",
+                "--ray-address",
+                "127.0.0.1:1",
+            ],
             [*run[:-3], "--suite", "nope"],
             [*run, "--tasks", ""],
             [*run, "--tasks", ","],

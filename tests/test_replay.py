@@ -232,3 +232,48 @@ def test_replay_bad_input_is_exit_2(recorded, cli, tmp_path):
     ):
         proc = cli("replay", str(run_file), *args, "-o", out)
         assert proc.returncode == 2 and message in proc.stderr, (args, proc.stderr)
+
+
+def test_a_served_policy_replays_through_its_server(recorded, cli):
+    """`--policy remote:HOST:PORT`: the trials replay through `evalharness serve` (token
+    required, loopback), and the server's policy identity is checked like a local one."""
+    from test_service import TOKEN, Serve
+
+    tmp, run_file, ckpt = recorded
+    key = read_run(run_file).trials["key"].iloc[-1]
+    env = {"EVALHARNESS_TOKEN": TOKEN}
+    with Serve("--policy", "plugin:early_fusion", "--checkpoint", str(ckpt)) as server:
+        out = tmp / "served.mcap"
+        proc = cli(
+            "replay",
+            str(run_file),
+            "--trial",
+            key,
+            "-o",
+            str(out),
+            "--policy",
+            server.spec,
+            env=env,
+        )
+        assert proc.returncode == 0, proc.stderr
+        assert "all reproduced" in proc.stdout
+        assert (
+            read_run(out).info["replay"]["policy"]["checkpoint_digest"]
+            == (read_run(run_file).info["policy"]["checkpoint_digest"])
+        )
+    other = tmp / "other" / ckpt.name
+    other.parent.mkdir(exist_ok=True)
+    other.write_bytes(ckpt.read_bytes() + b"\0")
+    with Serve("--policy", "plugin:early_fusion", "--checkpoint", str(other)) as server:
+        proc = cli(
+            "replay",
+            str(run_file),
+            "--trial",
+            key,
+            "-o",
+            str(tmp / "o.mcap"),
+            "--policy",
+            server.spec,
+            env=env,
+        )
+        assert proc.returncode == 2 and "checkpoint differs" in proc.stderr

@@ -92,6 +92,11 @@ def inspect_cmd(path: Path, as_json: bool, repair: Path | None, check: bool) -> 
         f"command:    {info['command']}",
         f"started:    {info['started_at']} on {info['host']}",
     ]
+    for e in run.execution:
+        lines.append(
+            f"executed:   {e['executor']}, {e['workers']} workers; {e['worker_losses']} workers"
+            f" lost, {e['reruns']} trials run again"
+        )
     for resume in info.get("resumes", []):
         retried = f", {resume['retried']} retried" if resume.get("retried") else ""
         lines.append(f"resumed:    {resume['started_at']}: {resume['recovered']} kept{retried}")

@@ -106,6 +106,21 @@ execution_options = _stack(
             metavar="N",
             help="Stop (exit 3) once more than N trials of this session failed with error/timeout.",
         ),
+        click.option(
+            "--executor",
+            type=click.Choice(["local", "ray"]),
+            default="local",
+            show_default=True,
+            help="Where trials run: local worker processes, or Ray actors on a cluster"
+            " (needs the ray extra; see --ray-address).",
+        ),
+        click.option(
+            "--ray-address",
+            default=None,
+            metavar="ADDR",
+            help="With --executor ray: the cluster to join (HOST:PORT of `ray start --head`,"
+            " or ray://...); default $RAY_ADDRESS, a local cluster if one runs, else a new one.",
+        ),
         click.option("--quiet", is_flag=True, help="No progress output."),
         click.option("--force", is_flag=True, help="Replace existing run files."),
         click.option(

@@ -94,6 +94,12 @@ def replay(
         raise EvalHarnessError("--cameras needs at least one camera name")
     if camera_names:
         os.environ.setdefault("MUJOCO_GL", "egl")
+        try:
+            import PIL  # noqa: F401  (JPEG encoding)
+        except ImportError:
+            raise EvalHarnessError(
+                "--cameras needs Pillow: pip install 'evalharness[replay]'"
+            ) from None
 
     from evalharness.outputs import ensure_dir
     from evalharness.policies.loader import build_policy, close_quietly, policy_identity

@@ -31,6 +31,7 @@ from evalharness.record import mcapio
 from evalharness.record.columns import BASE_COLUMNS, Columns, frame_from_npz
 from evalharness.record.mcapio import Damaged
 from evalharness.record.schema import (
+    EXECUTION_METADATA,
     MANIFEST_ATTACHMENT,
     PROFILE,
     READABLE_VERSIONS,
@@ -74,6 +75,7 @@ class Run:
     damaged: int = 0
     name: str | None = None  # the label reports use (compare --label); default: the file stem
     sequential: dict[str, Any] | None = None  # a sequential run's decision (when it stopped)
+    execution: tuple[dict[str, Any], ...] = ()  # per session on a cluster: workers lost, re-runs
 
     @property
     def label(self) -> str:
@@ -172,6 +174,7 @@ class _Reading:
         self.fh, self.size, self.path, self.where = fh, size, path, where
         self.info: dict[str, Any] | None = None
         self.sequential: dict[str, Any] | None = None
+        self.execution: list[dict[str, Any]] = []
         self.attachments: dict[str, bytes] = {}
         self.trial_channels: set[int] = set()
         self.records: list[dict[str, Any]] = []
@@ -230,6 +233,7 @@ class _Reading:
             records=tuple(self.records) if want_records else (),
             damaged=damaged,
             sequential=self.sequential,
+            execution=tuple(self.execution),
         )
 
     _expected: int | None = None
@@ -255,6 +259,8 @@ class _Reading:
             self.version = int(self.info["schema_version"])
         elif name == SEQUENTIAL_METADATA:
             self.sequential = _decode_metadata(values, self.where)
+        elif name == EXECUTION_METADATA:
+            self.execution.append(_decode_metadata(values, self.where))
 
     def _attachment(self, buf: Any, start: int, end: int) -> None:
         try:

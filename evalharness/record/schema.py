@@ -37,6 +37,7 @@ from typing import Any
 PROFILE = "evalharness"
 RUN_METADATA = "evalharness.run"
 SEQUENTIAL_METADATA = "evalharness.sequential"  # a sequential run's decision, when it stopped
+EXECUTION_METADATA = "evalharness.execution"  # how a cluster run went (workers lost, re-runs)
 TRIAL_TOPIC = "/evalharness/trial"
 TRIAL_SCHEMA_NAME = "evalharness.trial"
 SCENARIO_ATTACHMENT = "scenario.toml"

@@ -14,6 +14,7 @@ from mcap.writer import CompressionType, Writer
 from evalharness import SCHEMA_VERSION, __version__
 from evalharness.record.columns import Columns
 from evalharness.record.schema import (
+    EXECUTION_METADATA,
     LOG_STEP_NS,
     MANIFEST_ATTACHMENT,
     PROFILE,
@@ -190,4 +191,6 @@ def copy_run(run: Any, path: str | Path, info: dict[str, Any] | None = None) -> 
         writer.write_decoded(data)
     if getattr(run, "sequential", None):
         writer.add_metadata(SEQUENTIAL_METADATA, run.sequential)
+    for execution in getattr(run, "execution", ()):
+        writer.add_metadata(EXECUTION_METADATA, execution)
     return writer

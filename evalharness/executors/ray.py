@@ -1,0 +1,380 @@
+"""The Ray executor (`--executor ray`): simulator workers are Ray actors; the driver (this
+process) writes the run file exactly as with the local executor.
+
+* Each actor builds the suite adapter and the policy once (or connects to a policy server,
+  `remote:`), caches one env per (task, options), and runs the trials it is sent through the
+  same `rollout.run_trial`: a trial's outcome does not depend on where it ran. Trials and
+  records cross the cluster as plain data (dicts of numbers and strings).
+* Scheduling: two trials in flight per actor (the running one and the next), handing an actor
+  more of the task it has, as locally.
+* Faults: an actor that dies (its process crashed, or its node was lost) gives its trials back to
+  the queue: they run again elsewhere, with the same outcome since trials are deterministic. A
+  trial whose worker died `MAX_ATTEMPTS` times while running it (a deterministic crash) is
+  recorded as ``error`` with the reason. Every planned trial is recorded exactly once; the
+  re-runs are counted (`execution_info`, written to the run file).
+* `ray` is an optional extra (`pip install evalharness[ray]`), imported only here.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import time
+from collections.abc import Callable, Sequence
+from typing import Any
+
+from evalharness.errors import EvalHarnessError
+from evalharness.executors.local import PREFETCH, WorkerSpec, _env_key, _Queue
+from evalharness.rollout import ERROR, TIMEOUT, TrialRecord, run_trial
+from evalharness.scenarios import Trial, TrialKey
+from evalharness.seeding import TrialSeeds
+
+MAX_ATTEMPTS = 3  # a trial that kills its worker this many times is recorded as an error
+START_TIMEOUT = 600.0  # seconds an actor may take to build its suite and policy
+
+
+def _import_ray() -> Any:
+    try:
+        import ray
+    except ImportError:
+        raise EvalHarnessError(
+            "--executor ray needs Ray: pip install 'evalharness[ray]' (or pip install ray)"
+        ) from None
+    return ray
+
+
+def _check_reachable(address: str, timeout: float = 5.0) -> None:
+    """Fail fast (Ray itself retries for minutes) when HOST:PORT does not answer."""
+    import socket
+
+    if "://" in address or address == "auto":
+        return
+    host, _, port = address.rpartition(":")
+    if not host or not port.isdigit():
+        raise EvalHarnessError(f"--ray-address must be HOST:PORT or ray://..., got {address!r}")
+    try:
+        socket.create_connection((host, int(port)), timeout=timeout).close()
+    except OSError as exc:
+        raise EvalHarnessError(
+            f"cannot reach the Ray cluster at {address}: {exc.strerror or exc}"
+            " (is `ray start --head` running there?)"
+        ) from None
+
+
+def trial_to_data(trial: Trial) -> dict[str, Any]:
+    data = dataclasses.asdict(trial)
+    data["options"] = dict(trial.options)
+    return data
+
+
+def trial_from_data(data: dict[str, Any]) -> Trial:
+    return Trial(
+        key=TrialKey(**data["key"]),
+        seeds=TrialSeeds(**data["seeds"]),
+        horizon=data["horizon"],
+        task_index=data["task_index"],
+        options=data["options"],
+        instruction=data["instruction"],
+        repeat=data["repeat"],
+    )
+
+
+class SimWorker:
+    """The body of a simulator actor (wrapped by `ray.remote` at start)."""
+
+    def __init__(self, spec: dict[str, Any]) -> None:
+        from evalharness.policies.loader import build_policy
+        from evalharness.suites import load_adapter
+
+        self.spec = WorkerSpec(**spec)
+        self.suite = load_adapter(self.spec.adapter)
+        self.policy = build_policy(
+            self.spec.policy,
+            self.spec.checkpoint,
+            self.spec.policy_args,
+            self.spec.token,
+            self.spec.connect_wait,
+        )
+        self.envs: dict[tuple[str, str], Any] = {}
+
+    def ready(self) -> int:
+        return os.getpid()
+
+    def run(self, data: dict[str, Any]) -> dict[str, Any]:
+        trial = trial_from_data(data)
+        key = _env_key(trial)
+        try:
+            if key not in self.envs:
+                self.envs[key] = self.suite.make_env(trial.key.task, trial.options)
+        except Exception as exc:
+            record = TrialRecord.failed(
+                trial, ERROR, f"env construction failed: {type(exc).__name__}: {exc}"
+            )
+        else:
+            record = run_trial(trial, self.envs[key], self.policy, self.spec.adapter)
+        return record.to_json()
+
+    def close(self) -> None:
+        from evalharness.policies.loader import close_quietly
+
+        for env in self.envs.values():
+            try:
+                env.close()
+            except Exception:
+                pass
+        close_quietly(self.policy)
+
+
+class _Actor:
+    def __init__(self, handle: Any, ray: Any) -> None:
+        self.handle = handle
+        self.ready_ref = handle.ready.remote()
+        self.ready = False
+        self.started_at = time.monotonic()
+        self.inflight: list[tuple[Any, Trial]] = []  # (object ref, trial), running one first
+        self.running_since = 0.0
+        self.last_task: str | None = None
+
+
+class RayExecutor:
+    """Run trials on Ray actors (see the module doc). The interface of LocalExecutor."""
+
+    def __init__(
+        self,
+        spec: WorkerSpec,
+        workers: int | None = None,
+        trial_timeout: float | None = None,
+        address: str | None = None,
+        cpus_per_worker: float = 1.0,
+    ) -> None:
+        self.spec = spec
+        self.requested = workers
+        self.trial_timeout = trial_timeout
+        self.address = address
+        self.cpus = cpus_per_worker
+        self.deaths = 0  # actors lost
+        self.reruns = 0  # trials run again after their actor was lost
+        self.workers = 0
+        self._ray: Any = None
+        self._started_ray = False
+        self._actors: list[_Actor] = []
+        self.startup_s = 0.0
+
+    # -- cluster ----------------------------------------------------------------------------------
+
+    def _connect(self) -> Any:
+        if self._ray is not None:
+            return self._ray
+        ray = _import_ray()
+        kwargs: dict[str, Any] = {
+            "include_dashboard": False,
+            "log_to_driver": False,
+            "logging_level": "ERROR",
+            "ignore_reinit_error": True,
+        }
+        if not ray.is_initialized():
+            address = self.address or os.environ.get("RAY_ADDRESS")
+            if address:
+                _check_reachable(address)
+            try:
+                if address:
+                    ray.init(address=address, **kwargs)
+                else:  # join a local cluster if one runs, else start one for this run
+                    try:
+                        ray.init(address="auto", **kwargs)
+                    except ConnectionError:
+                        ray.init(**kwargs)
+                        self._started_ray = True
+            except ConnectionError as exc:
+                raise EvalHarnessError(
+                    f"cannot join the Ray cluster at {address}: {exc}".rstrip(": ")
+                ) from None
+        self._ray = ray
+        return ray
+
+    def _new_actor(self) -> _Actor:
+        ray = self._ray
+        remote = ray.remote(num_cpus=self.cpus, max_restarts=0)(SimWorker)
+        return _Actor(remote.remote(dataclasses.asdict(self.spec)), ray)
+
+    def start(self, n_trials: int) -> None:
+        """Join (or start) the cluster and start the actors; they build while the caller goes
+        on validating its inputs."""
+        if self._actors:
+            return
+        begin = time.monotonic()
+        ray = self._connect()
+        cpus = float(ray.cluster_resources().get("CPU", 1.0))
+        self.workers = self.requested or max(1, int(cpus // self.cpus))
+        self._actors = [self._new_actor() for _ in range(max(1, min(self.workers, n_trials)))]
+        self.startup_s = time.monotonic() - begin
+
+    def shutdown(self) -> None:
+        if self._ray is None:
+            return
+        for actor in self._actors:
+            try:
+                self._ray.kill(actor.handle, no_restart=True)
+            except Exception:
+                pass
+        self._actors = []
+        if self._started_ray:
+            self._ray.shutdown()
+            self._started_ray = False
+        self._ray = None
+
+    def execution_info(self) -> dict[str, Any]:
+        """What to record in the run file about this execution."""
+        return {
+            "executor": "ray",
+            "workers": self.workers,
+            "worker_losses": self.deaths,
+            "reruns": self.reruns,
+            "max_attempts": MAX_ATTEMPTS,
+        }
+
+    # -- the loop ---------------------------------------------------------------------------------
+
+    def run(
+        self,
+        trials: Sequence[Trial],
+        on_record: Callable[[TrialRecord], None],
+        ordered: bool = False,
+    ) -> None:
+        self.start(len(trials))
+        ray = self._ray
+        queue = _Queue(trials, ordered)
+        attempts: dict[TrialKey, int] = {}
+        errors = ray.exceptions
+        lost = (errors.RayActorError, errors.WorkerCrashedError, errors.ObjectLostError)
+        try:
+            while len(queue) or any(a.inflight for a in self._actors):
+                self._dispatch(queue)
+                refs = {a.ready_ref: a for a in self._actors if not a.ready}
+                refs.update({ref: a for a in self._actors for ref, _ in a.inflight})
+                if not refs:
+                    raise EvalHarnessError("no Ray worker left to run the remaining trials")
+                done, _ = ray.wait(list(refs), num_returns=1, timeout=self._timeout())
+                for ref in done:
+                    actor = refs[ref]
+                    if ref is actor.ready_ref:
+                        self._became_ready(actor, lost)
+                        continue
+                    try:
+                        data = ray.get(ref)
+                    except lost:
+                        self._lost(actor, queue, attempts, on_record, "its Ray worker died")
+                        continue
+                    except errors.RayTaskError as exc:
+                        trial = actor.inflight.pop(0)[1]
+                        on_record(TrialRecord.failed(trial, ERROR, str(exc).splitlines()[0]))
+                        continue
+                    actor.inflight.pop(0)
+                    actor.running_since = time.monotonic()
+                    on_record(_record(data))
+                self._expire(queue, on_record)
+        except BaseException:
+            self.shutdown()
+            raise
+        self.shutdown()
+
+    def _dispatch(self, queue: _Queue) -> None:
+        busy = {t.key.task for a in self._actors for _, t in a.inflight}
+        for actor in self._actors:
+            while actor.ready and len(actor.inflight) < PREFETCH and len(queue):
+                trial = queue.pop(actor.last_task, busy)
+                busy.add(trial.key.task)
+                if not actor.inflight:
+                    actor.running_since = time.monotonic()
+                actor.inflight.append((actor.handle.run.remote(trial_to_data(trial)), trial))
+                actor.last_task = trial.key.task
+
+    def _became_ready(self, actor: _Actor, lost: tuple[type[BaseException], ...]) -> None:
+        try:
+            self._ray.get(actor.ready_ref)
+        except lost:
+            self.deaths += 1
+            self._actors.remove(actor)  # its node is gone, or it could not start
+            if not self._actors:
+                raise EvalHarnessError("no Ray worker could start") from None
+            return
+        except self._ray.exceptions.RayTaskError as exc:
+            cause = str(exc).strip().splitlines()[-1]
+            raise EvalHarnessError(f"Ray worker could not start: {cause}") from None
+        actor.ready = True
+
+    def _lost(
+        self,
+        actor: _Actor,
+        queue: _Queue,
+        attempts: dict[TrialKey, int],
+        on_record: Callable[[TrialRecord], None],
+        reason: str,
+    ) -> None:
+        """The actor died: its running trial counts an attempt, every trial it held goes back
+        to the queue (or, after MAX_ATTEMPTS, the running one is recorded as an error); a new
+        actor replaces it."""
+        self.deaths += 1
+        held = [t for _, t in actor.inflight]
+        self._actors.remove(actor)
+        if held:
+            running = held[0]
+            attempts[running.key] = attempts.get(running.key, 0) + 1
+            if attempts[running.key] >= MAX_ATTEMPTS:
+                on_record(
+                    TrialRecord.failed(
+                        running,
+                        ERROR,
+                        f"{reason} while running this trial, {MAX_ATTEMPTS} times (the trial"
+                        " crashes its worker: a deterministic crash, not a lost node)",
+                    )
+                )
+                held = held[1:]
+            self.reruns += len(held)
+            queue.push_front(held)
+        self._actors.append(self._new_actor())
+
+    def _timeout(self) -> float | None:
+        if self.trial_timeout is None:
+            return None
+        running = [a.running_since for a in self._actors if a.inflight]
+        if not running:
+            return None
+        return max(0.0, min(running) + self.trial_timeout - time.monotonic()) + 0.01
+
+    def _expire(self, queue: _Queue, on_record: Callable[[TrialRecord], None]) -> None:
+        if self.trial_timeout is None:
+            return
+        now = time.monotonic()
+        for actor in list(self._actors):
+            if actor.inflight and now - actor.running_since > self.trial_timeout:
+                trial = actor.inflight[0][1]
+                self._ray.kill(actor.handle, no_restart=True)
+                self._actors.remove(actor)
+                queue.push_front([t for _, t in actor.inflight[1:]])
+                on_record(
+                    TrialRecord.failed(
+                        trial,
+                        TIMEOUT,
+                        f"trial exceeded --trial-timeout {self.trial_timeout}s",
+                        now - actor.running_since,
+                    )
+                )
+                self._actors.append(self._new_actor())
+
+
+def _record(data: dict[str, Any]) -> TrialRecord:
+    metrics = {k: (float("nan") if v is None else float(v)) for k, v in data["metrics"].items()}
+    return TrialRecord(
+        key=TrialKey(**data["key"]),
+        scene_seed=data["scene_seed"],
+        noise_seed=data["noise_seed"],
+        status=data["status"],
+        success=data["success"],
+        stages=dict(data["stages"]),
+        metrics=metrics,
+        steps=data["steps"],
+        duration_s=data["duration_s"],
+        error=data["error"],
+        repeat=data["repeat"],
+    )

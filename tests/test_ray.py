@@ -1,0 +1,326 @@
+"""`--executor ray` on a real 2-node Ray cluster on this machine (`ray start --head` plus a second
+node with its own CPU, both on 127.0.0.1): the same outcomes as the local executor, a lost node's
+trials run again elsewhere (every key once, the same outcomes, the re-runs recorded), and a trial
+that crashes its worker every time is recorded as an error after a bounded number of attempts."""
+
+from __future__ import annotations
+
+import os
+import secrets
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from conftest import run_cli
+
+from evalharness.record.reader import read_run
+
+RAY = str(Path(sys.executable).parent / "ray")
+FAULTS = str(Path(__file__).parent / "fault_policies.py")
+# Ray's token authentication (on by default): one token for the cluster and its clients
+ENV = {
+    "RAY_USAGE_STATS_ENABLED": "0",
+    "RAY_AUTH_MODE": "token",
+    "RAY_AUTH_TOKEN": secrets.token_hex(32),
+}
+SCENARIO = """
+name = "ray-mw"
+adapter = "metaworld"
+seed = 5
+episodes = {episodes}
+trials = 2
+horizon = {horizon}
+[[tasks]]
+name = "reach-v3"
+[[tasks]]
+name = "button-press-topdown-v3"
+"""
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _ray(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [RAY, *args], capture_output=True, text=True, timeout=180, env={**os.environ, **ENV}
+    )
+
+
+class Cluster:
+    """A head node and a second node (its own process group, so that it can be killed)."""
+
+    def __init__(self) -> None:
+        self.port = _free_port()
+        self.address = f"127.0.0.1:{self.port}"
+        common = ["--num-cpus=1", "--object-store-memory=80000000", "--disable-usage-stats"]
+        head = _ray(
+            "start",
+            "--head",
+            f"--port={self.port}",
+            "--node-ip-address=127.0.0.1",
+            "--include-dashboard=false",
+            *common,
+        )
+        assert head.returncode == 0, head.stderr
+        self.node = None
+        self.add_node(common)
+
+    def add_node(self, common: list[str] | None = None) -> None:
+        common = common or ["--num-cpus=1", "--object-store-memory=80000000"]
+        self.node = subprocess.Popen(
+            [
+                RAY,
+                "start",
+                f"--address={self.address}",
+                "--node-ip-address=127.0.0.1",
+                *common,
+                "--block",
+            ],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+            start_new_session=True,
+            env={**os.environ, **ENV},
+        )
+        self.wait_for_cpus(2)
+
+    def cpus(self) -> float:
+        code = (
+            "import ray, sys\n"
+            f"ray.init(address='{self.address}', logging_level='ERROR', log_to_driver=False)\n"
+            "print(sum(n['Resources'].get('CPU', 0) for n in ray.nodes() if n['Alive']))\n"
+        )
+        out = subprocess.run(
+            [sys.executable, "-c", code],
+            capture_output=True,
+            text=True,
+            timeout=120,
+            env={**os.environ, **ENV},
+        )
+        return float(out.stdout.strip().splitlines()[-1]) if out.returncode == 0 else 0.0
+
+    def wait_for_cpus(self, n: float) -> None:
+        deadline = time.monotonic() + 120
+        while self.cpus() < n:
+            assert time.monotonic() < deadline, "the second Ray node did not join"
+            time.sleep(1)
+
+    def kill_node(self) -> list[int]:
+        """SIGKILL every process of the second node: `ray start --block`, its raylet and the
+        worker processes the raylet started (its actors): the node is lost mid-trial."""
+        import psutil
+
+        assert self.node is not None
+        root = psutil.Process(self.node.pid)
+        victims = [root, *root.children(recursive=True)]
+        for p in victims:
+            try:
+                p.kill()
+            except psutil.NoSuchProcess:
+                pass
+        self.node.wait()
+        return [p.pid for p in victims]
+
+    def stop(self) -> None:
+        if self.node is not None and self.node.poll() is None:
+            os.killpg(self.node.pid, signal.SIGKILL)
+        _ray("stop", "--force")
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    _ray("stop", "--force")  # nothing left over from an earlier session
+    c = Cluster()
+    yield c
+    c.stop()
+
+
+def scenario(tmp_path: Path, episodes: int = 2, horizon: int = 60) -> Path:
+    path = tmp_path / f"ray-{episodes}-{horizon}.toml"
+    path.write_text(SCENARIO.format(episodes=episodes, horizon=horizon))
+    return path
+
+
+def outcomes(path: Path) -> list[tuple]:
+    frame = read_run(path).trials
+    stages = sorted(c for c in frame.columns if c.startswith("stage."))
+    return [
+        (r["key"], bool(r["success"]), int(r["steps"]), r["status"], *(r[s] for s in stages))
+        for _, r in frame.iterrows()
+    ]
+
+
+def run(*args: str, env: dict | None = None) -> subprocess.CompletedProcess[str]:
+    return run_cli("run", *args, "--quiet", env={**ENV, **(env or {})})
+
+
+def test_ray_gives_the_local_outcomes_oracle_and_learned(cluster, tmp_path, tiny_checkpoints):
+    ckpts, _ = tiny_checkpoints
+    sc = str(scenario(tmp_path))
+    for name, policy in (
+        ("oracle", ["--policy", "plugin:oracle", "--policy-arg", "noise_std=0.5"]),
+        (
+            "learned",
+            [
+                "--policy",
+                "plugin:early_fusion",
+                "--checkpoint",
+                str(ckpts / "early_fusion" / "epoch_2.pt"),
+                "--tasks",
+                "reach-v3",
+            ],
+        ),
+    ):
+        local, remote = tmp_path / f"{name}-local.mcap", tmp_path / f"{name}-ray.mcap"
+        proc = run(*policy, "--suite", sc, "--workers", "2", "-o", str(local))
+        assert proc.returncode == 0, proc.stderr
+        proc = run(
+            *policy,
+            "--suite",
+            sc,
+            "--workers",
+            "2",
+            "-o",
+            str(remote),
+            "--executor",
+            "ray",
+            "--ray-address",
+            cluster.address,
+        )
+        assert proc.returncode == 0, proc.stderr
+        assert outcomes(remote) == outcomes(local), name
+        ray_run = read_run(remote)
+        assert ray_run.complete and ray_run.execution[-1]["executor"] == "ray"
+        assert ray_run.execution[-1]["reruns"] == 0
+
+
+def test_a_trial_that_kills_its_worker_is_an_error_after_bounded_attempts(cluster, tmp_path):
+    out = tmp_path / "segv.mcap"
+    proc = run(
+        "--policy",
+        f"{FAULTS}:Segfault",
+        "--policy-arg",
+        'task="reach-v3"',
+        "--suite",
+        str(scenario(tmp_path, episodes=1, horizon=30)),
+        "-o",
+        str(out),
+        "--executor",
+        "ray",
+        "--ray-address",
+        cluster.address,
+        "--workers",
+        "2",
+    )
+    assert proc.returncode == 0, proc.stderr
+    frame = read_run(out).trials.set_index("key")
+    assert len(frame) == 4
+    bad = frame.loc["ray-mw/reach-v3/0/1"]
+    assert bad["status"] == "error" and "3 times" in bad["error"]
+    assert (frame.drop(index="ray-mw/reach-v3/0/1")["status"] == "ok").all()
+    execution = read_run(out).execution[-1]
+    assert execution["worker_losses"] >= 3
+
+
+def _wait_for_trials(child: subprocess.Popen, out: Path, n: int) -> None:
+    deadline = time.monotonic() + 300
+    while True:
+        assert child.poll() is None, child.communicate()
+        assert time.monotonic() < deadline
+        if out.exists():
+            try:
+                if len(read_run(out).trials) >= n:
+                    return
+            except Exception:
+                pass
+        time.sleep(0.5)
+
+
+def test_ctrl_c_and_resume_on_ray_as_locally(cluster, tmp_path):
+    sc = str(scenario(tmp_path, episodes=2, horizon=100))
+    out = tmp_path / "interrupted.mcap"
+    args = [
+        "--policy",
+        f"{FAULTS}:Slow",
+        "--policy-arg",
+        "delay=0.02",
+        "--suite",
+        sc,
+        "-o",
+        str(out),
+        "--executor",
+        "ray",
+        "--ray-address",
+        cluster.address,
+    ]
+    child = subprocess.Popen(
+        [sys.executable, "-m", "evalharness", "run", *args, "--quiet"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env={**os.environ, **ENV},
+    )
+    _wait_for_trials(child, out, 2)
+    child.send_signal(signal.SIGINT)
+    _, stderr = child.communicate(timeout=120)
+    assert child.returncode == 130, stderr
+    assert "--resume" in stderr and "Traceback" not in stderr
+    kept = len(read_run(out).trials)
+    assert 2 <= kept < 8
+    proc = run(*args, "--resume")
+    assert proc.returncode == 0, proc.stderr
+    keys = list(read_run(out).trials["key"])
+    assert len(keys) == len(set(keys)) == 8
+
+
+def test_a_lost_node_reruns_its_trials_elsewhere(cluster, tmp_path):
+    """Kill the second node's processes mid-run: the run completes with every planned key
+    exactly once, the outcomes of a local run, and the re-runs in the run file."""
+    sc = str(scenario(tmp_path, episodes=4, horizon=100))
+    local = tmp_path / "local.mcap"
+    policy = ["--policy", f"{FAULTS}:Slow", "--policy-arg", "delay=0.02"]  # ~1 s per trial
+    proc = run(*policy, "--suite", sc, "--workers", "2", "-o", str(local))
+    assert proc.returncode == 0, proc.stderr
+    out = tmp_path / "lost.mcap"
+    child = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "evalharness",
+            "run",
+            *policy,
+            "--suite",
+            sc,
+            "-o",
+            str(out),
+            "--quiet",
+            "--executor",
+            "ray",
+            "--ray-address",
+            cluster.address,
+            "--workers",
+            "2",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env={**os.environ, **ENV},
+    )
+    _wait_for_trials(child, out, 3)  # a few trials first, so that the node dies mid-run
+    killed = cluster.kill_node()
+    assert len(killed) > 2  # the node's raylet and its worker processes, not just `ray start`
+    _, stderr = child.communicate(timeout=600)
+    assert child.returncode == 0, stderr
+    run_file = read_run(out)
+    keys = list(run_file.trials["key"])
+    assert len(keys) == len(set(keys)) == run_file.planned == 16
+    assert outcomes(out) == outcomes(local)
+    execution = run_file.execution[-1]
+    assert execution["worker_losses"] >= 1 and execution["reruns"] >= 1
+    # (the last test of the module: the cluster keeps one node until the fixture stops it)
