@@ -47,47 +47,49 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _ray(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [RAY, *args], capture_output=True, text=True, timeout=180, env={**os.environ, **ENV}
-    )
+def _kill_tree(proc: subprocess.Popen) -> list[int]:
+    """SIGKILL a process and every process it started (recursively)."""
+    import psutil
+
+    try:
+        root = psutil.Process(proc.pid)
+        victims = [root, *root.children(recursive=True)]
+    except psutil.NoSuchProcess:
+        return []
+    for p in victims:
+        try:
+            p.kill()
+        except psutil.NoSuchProcess:
+            pass
+    proc.wait()
+    return [p.pid for p in victims]
 
 
 class Cluster:
-    """A head node and a second node (its own process group, so that it can be killed)."""
+    """A head node and a second node, each a `ray start --block` process of ours (so that the
+    test kills exactly what it started, never another Ray on the machine)."""
+
+    COMMON = ("--num-cpus=1", "--object-store-memory=80000000", "--disable-usage-stats")
 
     def __init__(self) -> None:
         self.port = _free_port()
         self.address = f"127.0.0.1:{self.port}"
-        common = ["--num-cpus=1", "--object-store-memory=80000000", "--disable-usage-stats"]
-        head = _ray(
-            "start",
-            "--head",
-            f"--port={self.port}",
-            "--node-ip-address=127.0.0.1",
-            "--include-dashboard=false",
-            *common,
-        )
-        assert head.returncode == 0, head.stderr
-        self.node = None
-        self.add_node(common)
+        self.head = self._start("--head", f"--port={self.port}", "--include-dashboard=false")
+        self.wait_for_cpus(1)
+        self.node: subprocess.Popen | None = None
+        self.add_node()
 
-    def add_node(self, common: list[str] | None = None) -> None:
-        common = common or ["--num-cpus=1", "--object-store-memory=80000000"]
-        self.node = subprocess.Popen(
-            [
-                RAY,
-                "start",
-                f"--address={self.address}",
-                "--node-ip-address=127.0.0.1",
-                *common,
-                "--block",
-            ],
+    def _start(self, *args: str) -> subprocess.Popen:
+        return subprocess.Popen(
+            [RAY, "start", *args, "--node-ip-address=127.0.0.1", *self.COMMON, "--block"],
             stdout=subprocess.DEVNULL,
             stderr=subprocess.DEVNULL,
             start_new_session=True,
             env={**os.environ, **ENV},
         )
+
+    def add_node(self) -> None:
+        self.node = self._start(f"--address={self.address}")
         self.wait_for_cpus(2)
 
     def cpus(self) -> float:
@@ -108,34 +110,24 @@ class Cluster:
     def wait_for_cpus(self, n: float) -> None:
         deadline = time.monotonic() + 120
         while self.cpus() < n:
-            assert time.monotonic() < deadline, "the second Ray node did not join"
+            assert self.head.poll() is None, "ray start --head exited"
+            assert time.monotonic() < deadline, "the Ray cluster did not come up"
             time.sleep(1)
 
     def kill_node(self) -> list[int]:
         """SIGKILL every process of the second node: `ray start --block`, its raylet and the
         worker processes the raylet started (its actors): the node is lost mid-trial."""
-        import psutil
-
         assert self.node is not None
-        root = psutil.Process(self.node.pid)
-        victims = [root, *root.children(recursive=True)]
-        for p in victims:
-            try:
-                p.kill()
-            except psutil.NoSuchProcess:
-                pass
-        self.node.wait()
-        return [p.pid for p in victims]
+        return _kill_tree(self.node)
 
     def stop(self) -> None:
-        if self.node is not None and self.node.poll() is None:
-            os.killpg(self.node.pid, signal.SIGKILL)
-        _ray("stop", "--force")
+        for proc in (self.node, self.head):
+            if proc is not None and proc.poll() is None:
+                _kill_tree(proc)
 
 
 @pytest.fixture(scope="module")
 def cluster():
-    _ray("stop", "--force")  # nothing left over from an earlier session
     c = Cluster()
     yield c
     c.stop()
@@ -242,7 +234,37 @@ def _wait_for_trials(child: subprocess.Popen, out: Path, n: int) -> None:
         time.sleep(0.5)
 
 
-def test_ctrl_c_and_resume_on_ray_as_locally(cluster, tmp_path):
+def test_a_worker_that_cannot_build_is_one_clear_error(cluster, tmp_path):
+    """A policy that builds on the driver but not on the workers (e.g. a node without the
+    checkpoint): exit 2 with the worker's reason, not a hang or an internal error."""
+    plugin = tmp_path / "nodeonly.py"
+    plugin.write_text(
+        "import sys\n"
+        "from evalharness.policies.oracle import OraclePolicy\n"
+        "class P(OraclePolicy):\n"
+        "    def __init__(self, checkpoint=None):\n"
+        "        if 'default_worker' in ' '.join(sys.argv):  # a Ray worker process\n"
+        "            raise FileNotFoundError('no checkpoint on this node')\n"
+        "        super().__init__(checkpoint)\n"
+    )
+    proc = run(
+        "--policy",
+        f"{plugin}:P",
+        "--suite",
+        str(scenario(tmp_path, episodes=1, horizon=20)),
+        "-o",
+        str(tmp_path / "n.mcap"),
+        "--executor",
+        "ray",
+        "--ray-address",
+        cluster.address,
+    )
+    assert proc.returncode == 2, proc.stderr
+    assert "a Ray worker could not start" in proc.stderr
+    assert "no checkpoint on this node" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_sigterm_and_resume_on_ray_as_locally(cluster, tmp_path):
     sc = str(scenario(tmp_path, episodes=2, horizon=100))
     out = tmp_path / "interrupted.mcap"
     args = [
@@ -267,7 +289,7 @@ def test_ctrl_c_and_resume_on_ray_as_locally(cluster, tmp_path):
         env={**os.environ, **ENV},
     )
     _wait_for_trials(child, out, 2)
-    child.send_signal(signal.SIGINT)
+    child.send_signal(signal.SIGTERM)  # what a scheduler sends; Ray must not take it over
     _, stderr = child.communicate(timeout=120)
     assert child.returncode == 130, stderr
     assert "--resume" in stderr and "Traceback" not in stderr

@@ -19,6 +19,8 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import signal
+import threading
 import time
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -126,11 +128,10 @@ class SimWorker:
 
 
 class _Actor:
-    def __init__(self, handle: Any, ray: Any) -> None:
+    def __init__(self, handle: Any) -> None:
         self.handle = handle
         self.ready_ref = handle.ready.remote()
         self.ready = False
-        self.started_at = time.monotonic()
         self.inflight: list[tuple[Any, Trial]] = []  # (object ref, trial), running one first
         self.running_since = 0.0
         self.last_task: str | None = None
@@ -176,6 +177,9 @@ class RayExecutor:
             address = self.address or os.environ.get("RAY_ADDRESS")
             if address:
                 _check_reachable(address)
+            # ray.init installs its own SIGTERM handler (sys.exit): keep ours, which turns
+            # SIGTERM into the interrupt path (exit 130, the run file closed, the resume hint)
+            term = signal.getsignal(signal.SIGTERM)
             try:
                 if address:
                     ray.init(address=address, **kwargs)
@@ -185,17 +189,20 @@ class RayExecutor:
                     except ConnectionError:
                         ray.init(**kwargs)
                         self._started_ray = True
-            except ConnectionError as exc:
-                raise EvalHarnessError(
-                    f"cannot join the Ray cluster at {address}: {exc}".rstrip(": ")
-                ) from None
+            except Exception as exc:
+                where = f"the Ray cluster at {address}" if address else "a local Ray cluster"
+                cause = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+                raise EvalHarnessError(f"cannot join {where}: {cause}") from None
+            finally:
+                if threading.current_thread() is threading.main_thread() and term is not None:
+                    signal.signal(signal.SIGTERM, term)
         self._ray = ray
         return ray
 
     def _new_actor(self) -> _Actor:
         ray = self._ray
         remote = ray.remote(num_cpus=self.cpus, max_restarts=0)(SimWorker)
-        return _Actor(remote.remote(dataclasses.asdict(self.spec)), ray)
+        return _Actor(remote.remote(dataclasses.asdict(self.spec)))
 
     def start(self, n_trials: int) -> None:
         """Join (or start) the cluster and start the actors; they build while the caller goes
@@ -244,9 +251,9 @@ class RayExecutor:
         self.start(len(trials))
         ray = self._ray
         queue = _Queue(trials, ordered)
-        attempts: dict[TrialKey, int] = {}
+        attempts: dict[tuple[TrialKey, int], int] = {}
         errors = ray.exceptions
-        lost = (errors.RayActorError, errors.WorkerCrashedError, errors.ObjectLostError)
+        progress = time.monotonic()  # the last time an actor became ready or returned a trial
         try:
             while len(queue) or any(a.inflight for a in self._actors):
                 self._dispatch(queue)
@@ -254,20 +261,31 @@ class RayExecutor:
                 refs.update({ref: a for a in self._actors for ref, _ in a.inflight})
                 if not refs:
                     raise EvalHarnessError("no Ray worker left to run the remaining trials")
-                done, _ = ray.wait(list(refs), num_returns=1, timeout=self._timeout())
+                waiting = not any(a.inflight for a in self._actors)  # only actors starting
+                timeout = self._timeout()
+                if waiting:
+                    timeout = max(0.0, progress + START_TIMEOUT - time.monotonic()) + 0.01
+                done, _ = ray.wait(list(refs), num_returns=1, timeout=timeout)
+                if not done and waiting and time.monotonic() - progress > START_TIMEOUT:
+                    raise EvalHarnessError(
+                        f"no Ray worker could be scheduled in {START_TIMEOUT:.0f} s (does the"
+                        f" cluster have {self.cpus:g} free CPU per worker?)"
+                    )
                 for ref in done:
                     actor = refs[ref]
+                    progress = time.monotonic()
                     if ref is actor.ready_ref:
-                        self._became_ready(actor, lost)
+                        self._became_ready(actor)
                         continue
                     try:
                         data = ray.get(ref)
-                    except lost:
-                        self._lost(actor, queue, attempts, on_record, "its Ray worker died")
-                        continue
-                    except errors.RayTaskError as exc:
+                    except errors.RayTaskError as exc:  # run() raised: not a lost worker
                         trial = actor.inflight.pop(0)[1]
-                        on_record(TrialRecord.failed(trial, ERROR, str(exc).splitlines()[0]))
+                        actor.running_since = time.monotonic()
+                        on_record(TrialRecord.failed(trial, ERROR, _cause(exc)))
+                        continue
+                    except errors.RayError:  # the actor, its worker or its node is gone
+                        self._lost(actor, queue, attempts, on_record, "its Ray worker died")
                         continue
                     actor.inflight.pop(0)
                     actor.running_since = time.monotonic()
@@ -289,25 +307,27 @@ class RayExecutor:
                 actor.inflight.append((actor.handle.run.remote(trial_to_data(trial)), trial))
                 actor.last_task = trial.key.task
 
-    def _became_ready(self, actor: _Actor, lost: tuple[type[BaseException], ...]) -> None:
+    def _became_ready(self, actor: _Actor) -> None:
+        errors = self._ray.exceptions
         try:
             self._ray.get(actor.ready_ref)
-        except lost:
+        except errors.RayError as exc:
+            if isinstance(exc, errors.RayTaskError) or getattr(exc, "actor_init_failed", False):
+                # building the suite or the policy failed on the worker (e.g. a checkpoint
+                # path that this node does not have): the run cannot go on anywhere like this
+                raise EvalHarnessError(f"a Ray worker could not start: {_cause(exc)}") from None
             self.deaths += 1
-            self._actors.remove(actor)  # its node is gone, or it could not start
+            self._actors.remove(actor)  # its node is gone
             if not self._actors:
-                raise EvalHarnessError("no Ray worker could start") from None
+                raise EvalHarnessError("no Ray worker could start (every one was lost)") from None
             return
-        except self._ray.exceptions.RayTaskError as exc:
-            cause = str(exc).strip().splitlines()[-1]
-            raise EvalHarnessError(f"Ray worker could not start: {cause}") from None
         actor.ready = True
 
     def _lost(
         self,
         actor: _Actor,
         queue: _Queue,
-        attempts: dict[TrialKey, int],
+        attempts: dict[tuple[TrialKey, int], int],
         on_record: Callable[[TrialRecord], None],
         reason: str,
     ) -> None:
@@ -317,10 +337,15 @@ class RayExecutor:
         self.deaths += 1
         held = [t for _, t in actor.inflight]
         self._actors.remove(actor)
+        try:  # it may be alive but unreachable: free its CPU for the replacement
+            self._ray.kill(actor.handle, no_restart=True)
+        except Exception:
+            pass
         if held:
             running = held[0]
-            attempts[running.key] = attempts.get(running.key, 0) + 1
-            if attempts[running.key] >= MAX_ATTEMPTS:
+            attempt = (running.key, running.repeat)
+            attempts[attempt] = attempts.get(attempt, 0) + 1
+            if attempts[attempt] >= MAX_ATTEMPTS:
                 on_record(
                     TrialRecord.failed(
                         running,
@@ -351,7 +376,10 @@ class RayExecutor:
                 trial = actor.inflight[0][1]
                 self._ray.kill(actor.handle, no_restart=True)
                 self._actors.remove(actor)
-                queue.push_front([t for _, t in actor.inflight[1:]])
+                self.deaths += 1
+                waiting = [t for _, t in actor.inflight[1:]]
+                self.reruns += len(waiting)
+                queue.push_front(waiting)
                 on_record(
                     TrialRecord.failed(
                         trial,
@@ -363,8 +391,14 @@ class RayExecutor:
                 self._actors.append(self._new_actor())
 
 
+def _cause(exc: BaseException) -> str:
+    """The last line of a Ray error: the original exception, not Ray's header."""
+    lines = [line.strip() for line in str(exc).strip().splitlines() if line.strip()]
+    return lines[-1] if lines else type(exc).__name__
+
+
 def _record(data: dict[str, Any]) -> TrialRecord:
-    metrics = {k: (float("nan") if v is None else float(v)) for k, v in data["metrics"].items()}
+    metrics = {k: (float("nan") if v is None else v) for k, v in data["metrics"].items()}
     return TrialRecord(
         key=TrialKey(**data["key"]),
         scene_seed=data["scene_seed"],
