@@ -30,7 +30,6 @@ from evalharness.sequential import SequentialMonitor, plan_sequential
 from evalharness.service.local import (
     START_TIMEOUT,
     TOKEN_ENV,
-    LocalService,
     ServiceError,
     start_local_service,
 )
@@ -69,6 +68,7 @@ class RunConfig:
     max_trials: int | None = None
     executor: str = "local"  # or "ray" (executors/ray.py)
     ray_address: str | None = None
+    policy_gpus: float = 0.0  # GPUs of the policy service actor (--executor ray)
 
 
 __all__ = ["RunFailed", "RunInterrupted"]  # raised by execute(); defined in errors.py
@@ -183,7 +183,7 @@ class PreparedRun:
     executor: Any  # LocalExecutor or executors.ray.RayExecutor
     planned: int
     previous: Run | None = None
-    service: LocalService | None = None
+    service: Any = None  # service.local.LocalService or executors.ray.RayService
     monitor: SequentialMonitor | None = None
 
     def release(self) -> None:
@@ -291,10 +291,24 @@ def prepare(cfg: RunConfig) -> PreparedRun:
             " `evalharness serve`, not to the client"
         )
     trials = cfg.scenario.trials(cfg.repeat)
-    service = None
+    service: Any = None
     executor: Any = None
     try:
-        if cfg.policy_service:  # the policy is built once, in its own process
+        if cfg.executor == "ray":
+            from evalharness.executors.ray import RayExecutor, start_ray_service
+
+            executor = RayExecutor(None, cfg.workers, cfg.trial_timeout, cfg.ray_address)
+        if cfg.policy_service and cfg.executor == "ray":  # a Ray actor, on --policy-gpus
+            service = start_ray_service(
+                executor,
+                cfg.policy,
+                cfg.checkpoint,
+                dict(cfg.policy_args),
+                cfg.max_batch,
+                cfg.max_wait_ms,
+                cfg.policy_gpus,
+            )
+        elif cfg.policy_service:  # the policy is built once, in its own process
             service = start_local_service(
                 cfg.policy, cfg.checkpoint, cfg.policy_args, cfg.max_batch, cfg.max_wait_ms
             )
@@ -310,15 +324,7 @@ def prepare(cfg: RunConfig) -> PreparedRun:
             )
             preload = [*adapter_modules(cfg.scenario.adapter), *policy_modules(cfg.policy)]
         if cfg.executor == "ray":
-            if cfg.policy_service:
-                raise EvalHarnessError(
-                    "--policy-service with --executor ray is not available: serve the policy"
-                    " with `evalharness serve` on a host the workers reach, and pass --policy"
-                    " remote:HOST:PORT"
-                )
-            from evalharness.executors.ray import RayExecutor
-
-            executor = RayExecutor(spec, cfg.workers, cfg.trial_timeout, cfg.ray_address)
+            executor.spec = spec
         else:
             executor = LocalExecutor(spec, cfg.workers, cfg.trial_timeout, preload=preload)
         executor.start(len(trials))  # workers start up while the inputs are validated here

@@ -174,16 +174,7 @@ def _bad_invocations(tmp_path):
     rows = {
         "run": [
             ["run", "--policy", "plugin:oracle", "--suite", "smoke", "--executor", "spark"],
-            [
-                "run",
-                "--policy",
-                "plugin:oracle",
-                "--suite",
-                "smoke",
-                "--executor",
-                "ray",
-                "--policy-service",
-            ],
+            ["run", "--policy", "plugin:oracle", *SMOKE, "--policy-gpus", "-1"],
             ["run", "--policy", "plugin:oracle", *SMOKE, "--executor", "ray", "--ray-address", "x"],
             [
                 "run",

@@ -264,6 +264,45 @@ def test_a_worker_that_cannot_build_is_one_clear_error(cluster, tmp_path):
     assert "no checkpoint on this node" in proc.stderr and "Traceback" not in proc.stderr
 
 
+def test_the_policy_service_as_a_ray_actor(cluster, tmp_path, tiny_checkpoints):
+    """--policy-service with --executor ray: the policy is built once, in a Ray actor (with
+    --policy-gpus GPUs; 0 here), served over the same protocol with a fresh token; the outcomes
+    are the local in-process ones."""
+    ckpts, _ = tiny_checkpoints
+    policy = [
+        "--policy",
+        "plugin:early_fusion",
+        "--checkpoint",
+        str(ckpts / "early_fusion" / "epoch_2.pt"),
+        "--tasks",
+        "reach-v3",
+    ]
+    sc = str(scenario(tmp_path))
+    local, served = tmp_path / "local.mcap", tmp_path / "served.mcap"
+    assert run(*policy, "--suite", sc, "-o", str(local)).returncode == 0
+    proc = run(
+        *policy,
+        "--suite",
+        sc,
+        "-o",
+        str(served),
+        "--executor",
+        "ray",
+        "--ray-address",
+        cluster.address,
+        "--policy-service",
+        "--policy-gpus",
+        "0",
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert outcomes(served) == outcomes(local)
+    info = read_run(served).info
+    assert info["service"]["mode"] == "policy-service"
+    assert (
+        info["policy"]["checkpoint_digest"] == read_run(local).info["policy"]["checkpoint_digest"]
+    )
+
+
 def test_sigterm_and_resume_on_ray_as_locally(cluster, tmp_path):
     sc = str(scenario(tmp_path, episodes=2, horizon=100))
     out = tmp_path / "interrupted.mcap"

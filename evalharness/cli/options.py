@@ -153,6 +153,14 @@ service_options = _stack(
             show_default=True,
             help="With --policy-service: how long a batch waits for more requests.",
         ),
+        click.option(
+            "--policy-gpus",
+            type=FiniteFloatRange(min=0),
+            default=0.0,
+            show_default=True,
+            metavar="N",
+            help="With --executor ray --policy-service: GPUs of the policy service actor.",
+        ),
     ]
 )
 

@@ -88,6 +88,7 @@ def sweep(
     policy_service: bool,
     max_batch: int,
     max_wait_ms: float,
+    policy_gpus: float,
     out_dir: Path | None,
     template: str,
     epochs: str,
@@ -121,6 +122,7 @@ def sweep(
         policy_service=policy_service,
         max_batch=max_batch,
         max_wait_ms=max_wait_ms,
+        policy_gpus=policy_gpus,
         force=force,
         retry_errors=retry_errors,
     )
@@ -168,6 +170,7 @@ def variance(
     policy_service: bool,
     max_batch: int,
     max_wait_ms: float,
+    policy_gpus: float,
     out_dir: Path | None,
     trials_per_episode: str,
     repeats: int,
@@ -206,6 +209,7 @@ def variance(
         policy_service=policy_service,
         max_batch=max_batch,
         max_wait_ms=max_wait_ms,
+        policy_gpus=policy_gpus,
         force=force,
         retry_errors=retry_errors,
     )
