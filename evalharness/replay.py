@@ -135,8 +135,10 @@ class ReplayResult:
     warnings: list[str] = field(default_factory=list)
 
 
-def select(run: Run, keys: Sequence[str], failures: bool, every: bool) -> list[dict[str, Any]]:
-    """The recorded trials to replay, in plan order."""
+def select(
+    run: Run, plan: Mapping[str, Trial], keys: Sequence[str], failures: bool, every: bool
+) -> list[dict[str, Any]]:
+    """The recorded trials to replay, in the order of `plan` (`planned_trials(run)`)."""
     by_key = {trial_key_string(r): r for r in run.records}
     if every:
         chosen = list(by_key)
@@ -150,19 +152,8 @@ def select(run: Run, keys: Sequence[str], failures: bool, every: bool) -> list[d
                 f" (keys look like {next(iter(by_key), 'suite/task/0/0')})"
             )
         chosen = list(dict.fromkeys(keys))
-    order = {k: i for i, k in enumerate(sorted(by_key, key=_plan_sort(run)))}
-    return [by_key[k] for k in sorted(chosen, key=order.__getitem__)]
-
-
-def _plan_sort(run: Run) -> Callable[[str], tuple[int, int, int, int]]:
-    tasks = {t["name"]: i for i, t in enumerate(run.manifest.get("tasks", []))}
-
-    def key(k: str) -> tuple[int, int, int, int]:
-        base, _, repeat = k.partition("#")
-        _, task, episode, trial = base.rsplit("/", 3)
-        return tasks.get(task, len(tasks)), int(episode), int(trial), int(repeat or 0)
-
-    return key
+    order = {k: i for i, k in enumerate(plan)}
+    return [by_key[k] for k in sorted(chosen, key=lambda k: order.get(k, len(order)))]
 
 
 def planned_trials(run: Run) -> dict[str, Trial]:
@@ -379,6 +370,7 @@ def _stamp(t: int) -> dict[str, int]:
 
 def replay(
     run: Run,
+    plan: Mapping[str, Trial],
     chosen: Sequence[Mapping[str, Any]],
     policy: Any,
     suite: Any,
@@ -388,8 +380,8 @@ def replay(
     camera_size: int = 128,
     on_trial: Callable[[TrialRecord, list[Mismatch]], None] | None = None,
 ) -> ReplayResult:
-    """Replay `chosen` (recorded trials of `run`) with `policy` on `suite`, writing `out`."""
-    plan = planned_trials(run)
+    """Replay `chosen` (recorded trials of `run`, in `plan`: `planned_trials(run)`) with
+    `policy` on `suite`, writing `out`."""
     adapter = run.info["suite"]["adapter"]
     result = ReplayResult()
     envs: dict[tuple[str, str], Any] = {}

@@ -8,7 +8,6 @@ from __future__ import annotations
 import os
 import secrets
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -16,6 +15,7 @@ from pathlib import Path
 
 import pytest
 from conftest import run_cli
+from test_service import free_port
 
 from evalharness.record.reader import read_run
 
@@ -39,12 +39,6 @@ name = "reach-v3"
 [[tasks]]
 name = "button-press-topdown-v3"
 """
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _kill_tree(proc: subprocess.Popen) -> list[int]:
@@ -72,7 +66,7 @@ class Cluster:
     COMMON = ("--num-cpus=1", "--object-store-memory=80000000", "--disable-usage-stats")
 
     def __init__(self) -> None:
-        self.port = _free_port()
+        self.port = free_port()
         self.address = f"127.0.0.1:{self.port}"
         self.head = self._start("--head", f"--port={self.port}", "--include-dashboard=false")
         self.wait_for_cpus(1)

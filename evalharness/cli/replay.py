@@ -111,11 +111,11 @@ def replay(
     run = read_run(run_file)
     if run.damaged:
         click.echo(f"warning: {run_file}: {run.state()}", err=True)
-    chosen = select(run, keys, failures, every)
+    plan = planned_trials(run)  # the scenario rebuilds the recorded trial set, before any work
+    chosen = select(run, plan, keys, failures, every)
     if not chosen:
         click.echo(f"no {'failed ' if failures else ''}trials in {run_file}: nothing to replay")
         return
-    planned_trials(run)  # the scenario rebuilds the recorded trial set, before any work
     recorded = run.info["policy"]
     if policy_spec is not None:
         if not policy_spec.startswith("remote:"):
@@ -169,7 +169,7 @@ def replay(
                 click.echo(f"  {m.field}: recorded {m.recorded!r}, replayed {m.replayed!r}")
 
         result = do_replay(
-            run, chosen, policy, suite, out, info, camera_names, camera_size, on_trial=report
+            run, plan, chosen, policy, suite, out, info, camera_names, camera_size, on_trial=report
         )
     finally:
         if policy is not None:

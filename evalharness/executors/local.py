@@ -41,6 +41,22 @@ def _env_key(trial: Trial) -> tuple[str, str]:
     return trial.key.task, json.dumps(dict(trial.options), sort_keys=True, default=str)
 
 
+def run_cached(
+    trial: Trial, suite: Any, envs: dict[tuple[str, str], Any], policy: Any, adapter: str
+) -> TrialRecord:
+    """Run `trial` in the worker's env for its task and options (built on first use, kept in
+    `envs`); a failure to build it is the trial's ``error`` record."""
+    key = _env_key(trial)
+    try:
+        if key not in envs:
+            envs[key] = suite.make_env(trial.key.task, trial.options)
+    except Exception as exc:
+        return TrialRecord.failed(
+            trial, ERROR, f"env construction failed: {type(exc).__name__}: {exc}"
+        )
+    return run_trial(trial, envs[key], policy, adapter)
+
+
 def worker_main(conn: Connection, spec: WorkerSpec) -> None:
     """Body of a worker process: build once, then run the trials it is sent until None."""
     # The parent handles Ctrl-C and SIGTERM (also when sent to the whole process group) and
@@ -72,17 +88,7 @@ def worker_main(conn: Connection, spec: WorkerSpec) -> None:
             trial = conn.recv()
             if trial is None:
                 break
-            key = _env_key(trial)
-            try:
-                if key not in envs:
-                    envs[key] = suite.make_env(trial.key.task, trial.options)
-            except Exception as exc:
-                record = TrialRecord.failed(
-                    trial, ERROR, f"env construction failed: {type(exc).__name__}: {exc}"
-                )
-            else:
-                record = run_trial(trial, envs[key], policy, spec.adapter)
-            conn.send(("result", record))
+            conn.send(("result", run_cached(trial, suite, envs, policy, spec.adapter)))
     finally:
         for env in envs.values():
             try:

@@ -26,8 +26,8 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 from evalharness.errors import EvalHarnessError
-from evalharness.executors.local import PREFETCH, WorkerSpec, _env_key, _Queue
-from evalharness.rollout import ERROR, TIMEOUT, TrialRecord, run_trial
+from evalharness.executors.local import PREFETCH, WorkerSpec, _Queue, run_cached
+from evalharness.rollout import ERROR, TIMEOUT, TrialRecord
 from evalharness.scenarios import Trial, TrialKey
 from evalharness.seeding import TrialSeeds
 
@@ -104,17 +104,7 @@ class SimWorker:
 
     def run(self, data: dict[str, Any]) -> dict[str, Any]:
         trial = trial_from_data(data)
-        key = _env_key(trial)
-        try:
-            if key not in self.envs:
-                self.envs[key] = self.suite.make_env(trial.key.task, trial.options)
-        except Exception as exc:
-            record = TrialRecord.failed(
-                trial, ERROR, f"env construction failed: {type(exc).__name__}: {exc}"
-            )
-        else:
-            record = run_trial(trial, self.envs[key], self.policy, self.spec.adapter)
-        return record.to_json()
+        return run_cached(trial, self.suite, self.envs, self.policy, self.spec.adapter).to_json()
 
     def close(self) -> None:
         from evalharness.policies.loader import close_quietly

@@ -105,12 +105,13 @@ def records(buf: Any, start: int, end: int) -> Iterator[tuple[int, int, int, int
         pos = body + length
 
 
-def record_at(buf: Any, offset: int, opcode: int, limit: int) -> tuple[int, int]:
-    """(body start, body end) of the record of `opcode` at `offset`; Damaged otherwise."""
+def record_at(buf: Any, offset: int, opcode: int | None, limit: int) -> tuple[int, int]:
+    """(body start, body end) of the record of `opcode` (None: any) at `offset`; Damaged
+    otherwise."""
     if offset + 9 > limit:
         raise Damaged(f"no record at offset {offset}")
     op, length = struct.unpack_from("<BQ", buf, offset)
-    if op != opcode:
+    if opcode is not None and op != opcode:
         raise Damaged(f"expected opcode 0x{opcode:02x} at offset {offset}, found 0x{op:02x}")
     if offset + 9 + length > limit:
         raise Damaged(f"record at offset {offset} runs past the end")

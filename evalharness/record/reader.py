@@ -380,7 +380,7 @@ class _Reading:
             if pos + len(mcapio.MAGIC) == size and buf[pos:size] == mcapio.MAGIC:
                 return
             try:
-                body, end = _record_bounds(buf, pos, size)
+                body, end = mcapio.record_at(buf, pos, None, size)
             except Damaged:
                 found = self._resync(buf, pos + 1)
                 if found is None:
@@ -436,7 +436,7 @@ class _Reading:
             if pos < 0:
                 return None
             try:
-                body, end = _record_bounds(buf, pos, self.size)
+                body, end = mcapio.record_at(buf, pos, None, self.size)
                 if body + 28 > end or not int.from_bytes(buf[body + 24 : body + 28], "little"):
                     raise Damaged("no CRC to trust")  # a chunk found by search must check
                 mcapio.chunk_records(buf, body, end)
@@ -444,15 +444,6 @@ class _Reading:
                 pos += 1
                 continue
             return pos
-
-
-def _record_bounds(buf: Any, pos: int, size: int) -> tuple[int, int]:
-    if pos + 9 > size:
-        raise Damaged("truncated record header")
-    length = int.from_bytes(buf[pos + 1 : pos + 9], "little")
-    if pos + 9 + length > size:
-        raise Damaged("record runs past the end of the file")
-    return pos + 9, pos + 9 + length
 
 
 def _checked_attachments(
