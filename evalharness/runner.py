@@ -441,6 +441,7 @@ def execute(
         try:
             if trials:
                 prepared.executor.run(trials, record, ordered=monitor is not None)
+                _check_all_recorded(trials, records, cfg.out)
         except _Decided:
             pass  # the workers are stopped; the trials still running are not needed
         except KeyboardInterrupt:
@@ -452,6 +453,20 @@ def execute(
             if callable(describe):  # e.g. Ray: workers lost and trials run again
                 writer.add_metadata(EXECUTION_METADATA, describe())
     return records
+
+
+def _check_all_recorded(trials: Sequence[Trial], records: Sequence[TrialRecord], out: Path) -> None:
+    """An executor returns once every trial it was given is recorded exactly once; if one did
+    not (a bug), say so rather than exit 0 with a silently incomplete run file."""
+    recorded = [key_string(r.key, r.repeat) for r in records]
+    missing = sorted({key_string(t.key, t.repeat) for t in trials} - set(recorded))
+    if missing or len(recorded) != len(set(recorded)):
+        raise RunFailed(
+            f"internal error: the executor returned with {len(missing)} trial(s) unrecorded"
+            f" (e.g. {missing[0] if missing else '-'}) and {len(recorded) - len(set(recorded))}"
+            f" recorded twice; {out} keeps what was recorded: `--resume` runs the rest;"
+            " please report this"
+        )
 
 
 @dataclass(frozen=True)

@@ -205,7 +205,9 @@ def test_a_trial_that_kills_its_worker_is_an_error_after_bounded_attempts(cluste
         "2",
     )
     assert proc.returncode == 0, proc.stderr
-    frame = read_run(out).trials.set_index("key")
+    recorded = read_run(out)
+    assert recorded.complete and recorded.problem is None, recorded.problem  # each key once
+    frame = recorded.trials.set_index("key")
     assert len(frame) == 4
     bad = frame.loc["ray-mw/reach-v3/0/1"]
     assert bad["status"] == "error" and "3 times" in bad["error"]

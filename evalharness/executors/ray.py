@@ -370,19 +370,17 @@ class RayExecutor:
                     if ref is actor.ready_ref:
                         self._became_ready(actor)
                         continue
+                    # by identity: when several of an actor's trials are done, ray.wait may
+                    # return a later one first
+                    index = next(i for i, (r, _) in enumerate(actor.inflight) if r is ref)
                     try:
-                        data = ray.get(ref)
-                    except errors.RayTaskError as exc:  # run() raised: not a lost worker
-                        trial = actor.inflight.pop(0)[1]
-                        actor.running_since = time.monotonic()
-                        on_record(TrialRecord.failed(trial, ERROR, _cause(exc)))
-                        continue
+                        record = self._result(ref, actor.inflight[index][1])
                     except errors.RayError:  # the actor, its worker or its node is gone
                         self._lost(actor, queue, attempts, on_record, "its Ray worker died")
                         continue
-                    actor.inflight.pop(0)
+                    del actor.inflight[index]
                     actor.running_since = time.monotonic()
-                    on_record(_record(data))
+                    on_record(record)
                 self._expire(queue, on_record)
         except BaseException:
             self.shutdown()
@@ -424,12 +422,22 @@ class RayExecutor:
         on_record: Callable[[TrialRecord], None],
         reason: str,
     ) -> None:
-        """The actor died: its running trial counts an attempt, every trial it held goes back
-        to the queue (or, after MAX_ATTEMPTS, the running one is recorded as an error); a new
-        actor replaces it."""
+        """The actor died: the trials it finished are recorded, its running trial counts an
+        attempt (after MAX_ATTEMPTS it is recorded as an error), every other trial it held goes
+        back to the queue; a new actor replaces it."""
         self.deaths += 1
-        held = [t for _, t in actor.inflight]
         self._actors.remove(actor)
+        held: list[Trial] = []
+        for ref, trial in actor.inflight:  # keep what it finished before it died
+            done, _ = self._ray.wait([ref], timeout=0)
+            try:
+                if not done:
+                    raise self._ray.exceptions.RayError
+                finished = self._result(ref, trial)
+            except self._ray.exceptions.RayError:
+                held.append(trial)
+                continue
+            on_record(finished)
         try:  # it may be alive but unreachable: free its CPU for the replacement
             self._ray.kill(actor.handle, no_restart=True)
         except Exception:
@@ -451,6 +459,13 @@ class RayExecutor:
             self.reruns += len(held)
             queue.push_front(held)
         self._actors.append(self._new_actor())
+
+    def _result(self, ref: Any, trial: Trial) -> TrialRecord:
+        """The record of a finished trial; raises RayError when its actor was lost."""
+        try:
+            return _record(self._ray.get(ref))
+        except self._ray.exceptions.RayTaskError as exc:  # run() raised: not a lost worker
+            return TrialRecord.failed(trial, ERROR, _cause(exc))
 
     def _timeout(self) -> float | None:
         if self.trial_timeout is None:
