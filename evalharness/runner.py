@@ -36,6 +36,7 @@ from evalharness.service.local import (
 from evalharness.suites import (
     Suite,
     adapter_modules,
+    adapter_runtime,
     check_options,
     check_tasks,
     load_adapter,
@@ -270,6 +271,32 @@ def _check_policy(policy: Any, cfg: RunConfig) -> None:
         ) from None
 
 
+def _runtime_of(cfg: RunConfig) -> Any:
+    """The runtime the suite's workers need (installed), or None."""
+    name = adapter_runtime(cfg.scenario.adapter)
+    if name is None:
+        return None
+    from evalharness.runtime import get_runtime
+
+    runtime = get_runtime(name).require(f"the {cfg.scenario.adapter} suite")
+    if cfg.executor == "ray":
+        raise EvalHarnessError(
+            f"the {cfg.scenario.adapter} suite runs on the local executor only (its workers"
+            f" need the {name} runtime on every node): drop --executor ray"
+        )
+    return runtime
+
+
+def _reads_images(policy: str) -> bool:
+    """Whether the policy reads camera images (a plugin class may say `needs_images = False`;
+    a remote policy is assumed to)."""
+    if policy.startswith("remote:"):
+        return True
+    from evalharness.policies.loader import resolve_policy
+
+    return bool(getattr(resolve_policy(policy), "needs_images", True))
+
+
 def prepare(cfg: RunConfig) -> PreparedRun:
     """Validate everything a run needs before any trial starts; raise EvalHarnessError."""
     from evalharness.policies.loader import build_policy
@@ -283,6 +310,10 @@ def prepare(cfg: RunConfig) -> PreparedRun:
         raise EvalHarnessError(f"--max-errors must be >= 0, got {cfg.max_errors}")
     check_options(cfg.scenario)
     remote = cfg.policy.startswith("remote:")
+    runtime = _runtime_of(cfg)
+    if runtime is not None and not remote and not cfg.policy_service:
+        # the policy stays in this environment, served to the runtime's workers
+        cfg = replace(cfg, policy_service=True)
     if cfg.policy_service and remote:
         raise EvalHarnessError("--policy-service serves a local policy; remote: is served already")
     if remote and (cfg.checkpoint is not None or cfg.policy_args):
@@ -316,7 +347,9 @@ def prepare(cfg: RunConfig) -> PreparedRun:
             target = service.spec if service is not None else cfg.policy
             token = service.token if service is not None else os.environ.get(TOKEN_ENV)
             wait = START_TIMEOUT if service is not None else None
-            spec = WorkerSpec(cfg.scenario.adapter, target, None, {}, token, wait)
+            spec = WorkerSpec(
+                cfg.scenario.adapter, target, None, {}, token, wait, _reads_images(cfg.policy)
+            )
             preload = adapter_modules(cfg.scenario.adapter)
         else:
             spec = WorkerSpec(
@@ -326,7 +359,9 @@ def prepare(cfg: RunConfig) -> PreparedRun:
         if cfg.executor == "ray":
             executor.spec = spec
         else:
-            executor = LocalExecutor(spec, cfg.workers, cfg.trial_timeout, preload=preload)
+            executor = LocalExecutor(
+                spec, cfg.workers, cfg.trial_timeout, preload=preload, runtime=runtime
+            )
         executor.start(len(trials))  # workers start up while the inputs are validated here
         suite = load_adapter(cfg.scenario.adapter)
         check_tasks(suite, cfg.scenario.task_names, cfg.scenario.name)

@@ -332,6 +332,12 @@ def _bad_invocations(tmp_path):
         ],
         "suites": [["suites", "--tasks", "nope"], ["suites", "--bogus"]],
         "policies": [["policies", "extra"]],
+        "runtime": [
+            ["runtime", "install", "libro"],
+            ["runtime", "install"],
+            ["runtime", "bogus"],
+            ["runtime", "list", "extra"],
+        ],
         "replay": [
             ["replay", str(good), "-o", str(tmp_path / "r.mcap")],
             ["replay", str(good), "--all", "--failures", "-o", str(tmp_path / "r.mcap")],

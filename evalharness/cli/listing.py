@@ -42,8 +42,12 @@ def suites(suite: str | None) -> None:
     click.echo()
     rows = []
     for info in ADAPTERS.values():
-        module = info.requires_module
-        ok = importlib.util.find_spec(module) is not None
+        if info.runtime is not None:
+            from evalharness.runtime import get_runtime
+
+            ok = get_runtime(info.runtime).status() == "installed"
+        else:
+            ok = importlib.util.find_spec(info.requires_module) is not None
         rows.append([info.name, "available" if ok else f"missing ({info.requires})", info.summary])
     click.echo(render(["adapter", "status", "benchmark"], rows, align="lll"))
 

@@ -35,6 +35,18 @@ class WorkerSpec:
     policy_args: Mapping[str, Any]
     token: str | None = None  # for a remote: policy (never recorded)
     connect_wait: float | None = None  # a policy service still starting: wait for it
+    cameras: bool = True  # False: the policy reads no images (adapters may skip rendering)
+
+
+def load_worker_suite(spec: WorkerSpec) -> Any:
+    """The suite adapter of a worker; told to skip cameras when the policy reads none."""
+    from evalharness.suites import load_adapter
+
+    suite = load_adapter(spec.adapter)
+    skip = getattr(suite, "without_cameras", None)
+    if not spec.cameras and callable(skip):
+        skip()
+    return suite
 
 
 def _env_key(trial: Trial) -> tuple[str, str]:
@@ -64,10 +76,9 @@ def worker_main(conn: Connection, spec: WorkerSpec) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     from evalharness.policies.loader import build_policy, close_quietly
-    from evalharness.suites import load_adapter
 
     try:
-        suite = load_adapter(spec.adapter)
+        suite = load_worker_suite(spec)
         policy = build_policy(
             spec.policy, spec.checkpoint, spec.policy_args, spec.token, spec.connect_wait
         )
@@ -196,13 +207,20 @@ class LocalExecutor:
         trial_timeout: float | None = None,
         start_method: str | None = None,
         preload: Sequence[str] = (),
+        runtime: Any = None,
     ) -> None:
+        """runtime: an `evalharness.runtime.Runtime` whose interpreter runs the workers."""
         self.spec = spec
         self.workers = workers or os.cpu_count() or 1
         if self.workers < 1:
             raise EvalHarnessError(f"--workers must be >= 1, got {self.workers}")
         self.trial_timeout = trial_timeout
-        self._ctx = mp.get_context(start_method or _default_start_method())
+        if runtime is not None:
+            from evalharness.executors.runtime_worker import RuntimeContext
+
+            self._ctx: Any = RuntimeContext(runtime)
+        else:
+            self._ctx = mp.get_context(start_method or _default_start_method())
         if self._ctx.get_start_method() == "forkserver":
             # Workers fork from a clean server process that imported the simulator once: no
             # per-worker import cost, no threads inherited from the parent (torch, tqdm).

@@ -26,7 +26,13 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 from evalharness.errors import EvalHarnessError
-from evalharness.executors.local import PREFETCH, WorkerSpec, _Queue, run_cached
+from evalharness.executors.local import (
+    PREFETCH,
+    WorkerSpec,
+    _Queue,
+    load_worker_suite,
+    run_cached,
+)
 from evalharness.rollout import ERROR, TIMEOUT, TrialRecord
 from evalharness.scenarios import Trial, TrialKey
 from evalharness.seeding import TrialSeeds
@@ -86,10 +92,9 @@ class SimWorker:
 
     def __init__(self, spec: dict[str, Any]) -> None:
         from evalharness.policies.loader import build_policy
-        from evalharness.suites import load_adapter
 
         self.spec = WorkerSpec(**spec)
-        self.suite = load_adapter(self.spec.adapter)
+        self.suite = load_worker_suite(self.spec)
         self.policy = build_policy(
             self.spec.policy,
             self.spec.checkpoint,

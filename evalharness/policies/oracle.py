@@ -2,7 +2,8 @@
 
 For Meta-World it wraps the expert of each task (``metaworld.policies.ENV_POLICY_MAP``); for
 robosuite it uses the state machines of `scripted_robosuite` (Lift, Stack, PickPlaceCan,
-NutAssemblySquare, Door).
+NutAssemblySquare, Door), and for LIBERO its pick-and-place machine on every task whose goal puts
+one object in or on another (all of LIBERO-Object and -Spatial, 8 of LIBERO-Goal, 69 of -90/-10).
 ``noise_std`` adds i.i.d. Gaussian noise N(0, noise_std^2) to every action component, drawn from
 the trial's noise stream ``ctx.noise``, then clips to the action bounds: at 0 the oracle is the
 deterministic expert, and its success falls as the noise grows. Same trial, same noise_std ->
@@ -37,7 +38,17 @@ def _robosuite_expert(task: str) -> Any:
         raise EvalHarnessError(f"oracle: no scripted expert for robosuite task {task!r}") from None
 
 
-_EXPERTS = {"metaworld": _metaworld_expert, "robosuite": _robosuite_expert}
+def _libero_expert(task: str) -> Any:
+    from evalharness.policies.scripted_robosuite import libero_expert
+
+    return libero_expert(task)
+
+
+_EXPERTS = {
+    "metaworld": _metaworld_expert,
+    "robosuite": _robosuite_expert,
+    "libero": _libero_expert,
+}
 
 
 def quiet_metaworld_warnings() -> None:
@@ -51,6 +62,8 @@ def quiet_metaworld_warnings() -> None:
 class OraclePolicy:
     """Scripted expert + Gaussian action noise from ``ctx.noise``."""
 
+    needs_images = False  # it reads the simulator's state: suites may skip rendering
+
     def __init__(self, checkpoint: str | None = None, noise_std: float = 0.0) -> None:
         if not isinstance(noise_std, int | float) or noise_std < 0:
             raise EvalHarnessError(f"oracle: noise_std must be a number >= 0, got {noise_std!r}")
@@ -59,6 +72,20 @@ class OraclePolicy:
         self._experts: dict[tuple[str, str], Any] = {}
         self._expert: Any = None
         self._ctx: TrialContext | None = None
+
+    def validate(self, adapter: str, tasks: tuple[str, ...]) -> None:
+        """Refuse LIBERO tasks that no scripted expert covers (before any trial runs)."""
+        if adapter != "libero":
+            return
+        from evalharness.suites.libero import pick_and_place
+
+        uncovered = [t for t in tasks if pick_and_place(t) is None]
+        if uncovered:
+            raise EvalHarnessError(
+                f"oracle: no scripted expert for {len(uncovered)} LIBERO task(s) whose goal is"
+                f" not to put one object in or on another: {', '.join(uncovered[:3])}"
+                f"{' ...' if len(uncovered) > 3 else ''} (choose others with --tasks)"
+            )
 
     def reset(self, ctx: TrialContext) -> None:
         key = (ctx.adapter, ctx.task)

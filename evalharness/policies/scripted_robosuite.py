@@ -151,3 +151,16 @@ def robosuite_expert(task: str) -> PickPlaceExpert | DoorExpert:
         "Door": DoorExpert,
     }
     return experts[task]()
+
+
+def libero_expert(task: str) -> PickPlaceExpert:
+    """The pick-and-place machine for a LIBERO task whose goal puts one object in or on another
+    (the adapter's ``grasp_pos``: the object's body origin, ``target_pos``: the region or object
+    it goes to); EvalHarnessError for other goals. Its success varies with the object's shape
+    (it grasps at the body origin, straight down, without re-orienting): see the README."""
+    from evalharness.errors import EvalHarnessError
+    from evalharness.suites.libero import pick_and_place
+
+    if pick_and_place(task) is None:
+        raise EvalHarnessError(f"oracle: no scripted expert for LIBERO task {task!r}")
+    return PickPlaceExpert(lift_height=0.15, place_height=0.08, carry_height=0.15)

@@ -80,6 +80,7 @@ class AdapterInfo:
     requires: str  # what to install
     summary: str
     requires_module: str  # the module whose presence makes the adapter available
+    runtime: str | None = None  # runs in this runtime's interpreter (evalharness.runtime)
 
 
 ADAPTERS: dict[str, AdapterInfo] = {
@@ -107,7 +108,21 @@ ADAPTERS: dict[str, AdapterInfo] = {
         "RoboCasa kitchens on robosuite (needs ~10 GB of assets)",
         "robocasa",
     ),
+    "libero": AdapterInfo(
+        "libero",
+        "evalharness.suites.libero:LiberoSuite",
+        "evalharness runtime install libero",
+        "LIBERO (Spatial, Object, Goal, 10, 90) on robosuite 1.4, in its own runtime",
+        "libero",
+        runtime="libero",
+    ),
 }
+
+
+def adapter_runtime(name: str) -> str | None:
+    """The runtime an adapter's workers run in (None: this interpreter)."""
+    info = ADAPTERS.get(name)
+    return None if info is None else info.runtime
 
 
 def load_adapter(name: str) -> Suite:
@@ -132,7 +147,9 @@ def load_adapter(name: str) -> Suite:
 def adapter_modules(name: str) -> list[str]:
     """Modules worth importing once before workers fork (the adapter and its simulator)."""
     info = ADAPTERS.get(name)
-    return [] if info is None else [info.target.partition(":")[0], info.requires_module]
+    if info is None or info.runtime is not None:
+        return []
+    return [info.target.partition(":")[0], info.requires_module]
 
 
 def adapter_options(name: str) -> frozenset[str] | None:

@@ -1,0 +1,107 @@
+"""Worker processes in a runtime's interpreter (see `evalharness.runtime`).
+
+The local executor's workers, started with another Python: the child loads *this* evalharness
+package from its directory (so both sides run the same code, whatever the runtime has installed),
+reads its WorkerSpec as JSON on stdin and runs `worker_main` on a socket pair with the parent,
+exactly as a multiprocessing worker does (the same messages; a local pipe between two of our own
+processes, never a network). `RuntimeContext` gives the executor the two things it takes from a
+multiprocessing context: `Pipe()` and `Process(target=worker_main, args=(conn, spec))`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import multiprocessing as mp
+import os
+import subprocess
+import sys
+from multiprocessing.connection import Connection
+from pathlib import Path
+from typing import Any
+
+import evalharness
+
+BOOT = """\
+import importlib.util, sys
+package = sys.argv[1]
+spec = importlib.util.spec_from_file_location(
+    "evalharness", package + "/__init__.py", submodule_search_locations=[package]
+)
+module = importlib.util.module_from_spec(spec)
+sys.modules["evalharness"] = module
+spec.loader.exec_module(module)
+from evalharness.executors.runtime_worker import child_main
+child_main(int(sys.argv[2]))
+"""
+
+
+def child_main(fd: int) -> None:
+    from evalharness.executors.local import WorkerSpec, worker_main
+
+    spec = WorkerSpec(**json.loads(sys.stdin.read()))
+    worker_main(Connection(fd), spec)
+
+
+class RuntimeProcess:
+    """A worker in the runtime's interpreter, with the interface of multiprocessing.Process
+    that the executor uses (start, is_alive, kill, join, exitcode, sentinel)."""
+
+    def __init__(self, runtime: Any, conn: Connection, spec: Any) -> None:
+        self.runtime, self.conn, self.spec = runtime, conn, spec
+        self.popen: subprocess.Popen[bytes] | None = None
+        self.sentinel = -1
+
+    def start(self) -> None:
+        fd = self.conn.fileno()
+        package = str(Path(evalharness.__file__).resolve().parent)
+        self.popen = subprocess.Popen(
+            [str(self.runtime.python), "-I", "-c", BOOT, package, str(fd)],
+            stdin=subprocess.PIPE,
+            pass_fds=(fd,),
+            env=self.runtime.environ(),
+        )
+        assert self.popen.stdin is not None
+        self.popen.stdin.write(json.dumps(dataclasses.asdict(self.spec)).encode())
+        self.popen.stdin.close()
+        self.sentinel = os.pidfd_open(self.popen.pid)  # readable once the process has exited
+
+    @property
+    def exitcode(self) -> int | None:
+        return None if self.popen is None else self.popen.poll()
+
+    def is_alive(self) -> bool:
+        return self.popen is not None and self.popen.poll() is None
+
+    def kill(self) -> None:
+        if self.is_alive():
+            assert self.popen is not None
+            self.popen.kill()
+
+    def join(self, timeout: float | None = None) -> None:
+        if self.popen is None:
+            return
+        try:
+            self.popen.wait(timeout)
+        except subprocess.TimeoutExpired:
+            return
+        if self.sentinel >= 0:
+            os.close(self.sentinel)
+            self.sentinel = -1
+
+
+class RuntimeContext:
+    """What the local executor needs of a multiprocessing context, for runtime workers."""
+
+    def __init__(self, runtime: Any) -> None:
+        self.runtime = runtime
+
+    def Pipe(self) -> tuple[Connection, Connection]:
+        return mp.Pipe()
+
+    def Process(self, target: Any, args: tuple[Any, ...], daemon: bool = True) -> RuntimeProcess:
+        conn, spec = args
+        return RuntimeProcess(self.runtime, conn, spec)
+
+    def get_start_method(self) -> str:
+        return "runtime"

@@ -1,0 +1,263 @@
+"""LIBERO adapter (hf-libero 0.1.4 on robosuite 1.4.0, run in the `libero` runtime).
+
+Its trials run in worker processes of the runtime's interpreter (`evalharness.runtime`; LIBERO
+needs robosuite 1.4, the robosuite suite 1.5); this module is imported on both sides and imports
+LIBERO only when it builds an env, in a worker.
+
+Tasks: the benchmark's, in LIBERO's task-map order (`libero_tasks.json`, generated from
+`libero/libero/benchmark/libero_suite_task_map.py` and the BDDL files; a test checks it against
+the installed LIBERO). The instruction is LIBERO's `task.language` (from the task's file name),
+the prompt openpi and OpenVLA give their policies.
+
+Episode e = the task's fixed initial state e (`init_files/<suite>/<task>.pruned_init`, 50 per
+task), set explicitly from the trial key after a reset, as openpi and OpenVLA do
+(`env.reset()` then `env.set_init_state(init_states[e])`), never from a reset counter (LeRobot
+advances it on every reset, so its results depend on the number of parallel envs). Before the
+reset the global NumPy generator is seeded from the scene seed (`env.seed`, which is all LIBERO's
+seed does): LIBERO places fixtures with it, and the flattened state does not cover them. Then
+`wait_steps` no-op actions ``[0]*6 + [-1]`` let the objects settle (10, as openpi and OpenVLA);
+they are not counted in the horizon. The initial states are read without torch and without
+unpickling arbitrary objects: they are NumPy arrays pickled in torch's zip format, and only
+NumPy's array constructors are allowed.
+
+Observations: LIBERO's dict unchanged (``agentview_image``, ``robot0_eye_in_hand_image``: H x W x 3
+uint8 as robosuite renders them, upside down: openpi and OpenVLA rotate them by 180 degrees;
+``robot0_eef_pos``, ``robot0_eef_quat`` (x y z w), ``robot0_gripper_qpos``, every object's pose),
+plus ``state``: openpi's 8-d vector (eef position, axis-angle, gripper qpos), and for goals that
+place one movable object (``In``/``On``) ``grasp_pos`` (the object) and ``target_pos`` (where it
+goes), which scripted experts use. Cameras are rendered only with ``camera_obs = true`` and when
+the policy reads images (the oracle does not).
+Success: LIBERO's own goal predicates (``_check_success``, the ``done`` of its step).
+Stages, for those pick-and-place goals: ``approach`` (end effector within 5 cm of the object),
+``grasped`` (robosuite's both-finger-pads contact check), ``lifted`` (object 4 cm above its start).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import logging
+import os
+import pickle
+import zipfile
+from collections.abc import Mapping
+from functools import cache
+from importlib import resources
+from pathlib import Path
+from typing import Any, ClassVar
+
+import numpy as np
+
+from evalharness.errors import EvalHarnessError
+from evalharness.scenarios import Trial
+from evalharness.suites import StepResult
+
+OPTIONS = {"camera_obs", "cameras", "camera_size", "wait_steps", "control_freq"}
+NOOP = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0])
+SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10", "libero_90")
+
+
+@cache
+def task_table() -> dict[str, dict[str, Any]]:
+    """Every LIBERO task: its suite folder, language, goal predicates and objects."""
+    text = resources.files("evalharness.suites").joinpath("libero_tasks.json").read_text()
+    tasks: dict[str, dict[str, Any]] = json.loads(text)["tasks"]
+    return tasks
+
+
+def pick_and_place(task: str) -> tuple[str, str] | None:
+    """(object, target) when the task's goal is to put one movable object in or on something."""
+    info = task_table()[task]
+    goal = info["goal"]
+    if len(goal) == 1 and goal[0][0] in ("in", "on") and goal[0][1] in info["objects"]:
+        return goal[0][1], goal[0][2]
+    return None
+
+
+class _ArraysOnly(pickle.Unpickler):
+    ALLOWED: ClassVar[set[tuple[str, str]]] = {
+        ("numpy.core.multiarray", "_reconstruct"),
+        ("numpy._core.multiarray", "_reconstruct"),
+        ("numpy", "ndarray"),
+        ("numpy", "dtype"),
+        ("_codecs", "encode"),
+    }
+
+    def find_class(self, module: str, name: str) -> Any:
+        if (module, name) not in self.ALLOWED:
+            raise pickle.UnpicklingError(f"refused {module}.{name} in a LIBERO init-state file")
+        return super().find_class(module, name)
+
+
+def load_init_states(path: Path) -> np.ndarray:
+    """A `.pruned_init` file: (n_states, state_dim) float64 (torch's zip format, NumPy inside)."""
+    with zipfile.ZipFile(path) as archive:
+        name = next(n for n in archive.namelist() if n.endswith("data.pkl"))
+        states = _ArraysOnly(io.BytesIO(archive.read(name))).load()
+    return np.asarray(states, dtype=np.float64)
+
+
+def _quiet_robosuite() -> None:
+    """robosuite 1.4 advises about its private macro file on every import: drop that."""
+
+    def keep(record: logging.LogRecord) -> bool:
+        return not any(t in record.getMessage() for t in ("private macro file", "setup_macros"))
+
+    logger = logging.getLogger("robosuite_logs")
+    if not any(getattr(f, "__name__", "") == "keep" for f in logger.filters):
+        logger.addFilter(keep)
+
+
+def _libero_root() -> Path:
+    if "LIBERO_CONFIG_PATH" not in os.environ:  # LIBERO would prompt and write ~/.libero
+        raise EvalHarnessError(
+            "LIBERO runs in the libero runtime's workers (LIBERO_CONFIG_PATH is not set)"
+        )
+    _quiet_robosuite()
+    try:
+        import libero.libero
+    except ModuleNotFoundError as exc:
+        raise EvalHarnessError(
+            f"the LIBERO suite needs {exc.name!r}: evalharness runtime install libero"
+        ) from None
+    return Path(libero.libero.__file__).parent
+
+
+def _axis_angle(quat: np.ndarray) -> np.ndarray:
+    """x y z w quaternion -> axis-angle (robosuite's quat2axisangle, as openpi uses it)."""
+    q = np.asarray(quat, dtype=np.float64)
+    w = float(np.clip(q[3], -1.0, 1.0))
+    den = np.sqrt(1.0 - w * w)
+    if np.isclose(den, 0.0):
+        return np.zeros(3)
+    return q[:3] * 2.0 * np.arccos(w) / den
+
+
+class LiberoTaskEnv:
+    def __init__(self, task: str, options: Mapping[str, Any], cameras: bool = True) -> None:
+        unknown = set(options) - OPTIONS
+        if unknown:
+            raise EvalHarnessError(
+                f"libero: unknown option(s) {sorted(unknown)}; options are {sorted(OPTIONS)}"
+            )
+        root = _libero_root()
+        from libero.libero.envs.env_wrapper import ControlEnv
+
+        info = task_table()[task]
+        self.task = task
+        self.instruction = info["language"]
+        self.wait_steps = int(options.get("wait_steps", 10))
+        self.init_states = load_init_states(
+            root / "init_files" / info["suite"] / f"{task}.pruned_init"
+        )
+        render = bool(options.get("camera_obs", True)) and cameras
+        size = int(options.get("camera_size", 256))
+        self._env = ControlEnv(
+            bddl_file_name=str(root / "bddl_files" / info["suite"] / f"{task}.bddl"),
+            use_camera_obs=render,
+            has_renderer=False,
+            has_offscreen_renderer=render,
+            camera_names=list(options.get("cameras", ["agentview", "robot0_eye_in_hand"])),
+            camera_heights=size,
+            camera_widths=size,
+            control_freq=int(options.get("control_freq", 20)),
+            # robosuite raises past its horizon (1000); the harness ends trials itself
+            ignore_done=True,
+        )
+        self.target = pick_and_place(task)
+        self.stage_names: tuple[str, ...] = ("approach", "grasped", "lifted") if self.target else ()
+        self.action_low = -np.ones(7)
+        self.action_high = np.ones(7)
+        self._start_z = 0.0
+
+    @property
+    def episodes(self) -> int:
+        return len(self.init_states)
+
+    def reset(self, trial: Trial) -> dict[str, Any]:
+        episode = trial.key.episode
+        if not 0 <= episode < len(self.init_states):
+            raise EvalHarnessError(
+                f"libero: task {self.task} has {len(self.init_states)} initial states;"
+                f" episode {episode} does not exist (episodes must be <= {len(self.init_states)})"
+            )
+        env = self._env
+        env.seed(trial.seeds.scene % 2**32)  # LIBERO's fixture placement uses np.random
+        env.reset()
+        obs = env.set_init_state(self.init_states[episode])
+        for _ in range(self.wait_steps):
+            obs, _reward, _done, _info = env.step(NOOP)
+        if self.target is not None:
+            self._start_z = float(self._pos(self.target[0])[2])
+        return self._augment(obs)
+
+    def _pos(self, name: str) -> np.ndarray:
+        return np.array(self._env.env.object_states_dict[name].get_geom_state()["pos"])
+
+    def _augment(self, obs: dict[str, Any]) -> dict[str, Any]:
+        obs = dict(obs)
+        obs["state"] = np.concatenate(
+            [
+                obs["robot0_eef_pos"],
+                _axis_angle(obs["robot0_eef_quat"]),
+                obs["robot0_gripper_qpos"],
+            ]
+        )
+        if self.target is not None:
+            obs["grasp_pos"] = self._pos(self.target[0])
+            obs["target_pos"] = self._pos(self.target[1])
+        return obs
+
+    def step(self, action: np.ndarray) -> StepResult:
+        obs, _reward, done, _info = self._env.step(np.asarray(action, dtype=np.float64))
+        obs = self._augment(obs)
+        stages: dict[str, bool] = {}
+        if self.target is not None:
+            inner = self._env.env
+            stages = {
+                "approach": bool(np.linalg.norm(obs["robot0_eef_pos"] - obs["grasp_pos"]) < 0.05),
+                "grasped": bool(
+                    inner._check_grasp(
+                        gripper=inner.robots[0].gripper,
+                        object_geoms=inner.get_object(self.target[0]),
+                    )
+                ),
+                "lifted": bool(obs["grasp_pos"][2] > self._start_z + 0.04),
+            }
+        return StepResult(obs, bool(done), stages)
+
+    def metrics(self) -> dict[str, float]:
+        if self.target is None:
+            return {}
+        pos = self._pos(self.target[0])
+        return {
+            "object_height_gain": float(pos[2] - self._start_z),
+            "object_to_target": float(np.linalg.norm(pos - self._pos(self.target[1]))),
+        }
+
+    def close(self) -> None:
+        self._env.close()
+
+
+class LiberoSuite:
+    """In the main environment: the task list and the runtime's versions; in a runtime worker:
+    the envs."""
+
+    adapter = "libero"
+
+    def __init__(self) -> None:
+        self.cameras = True
+
+    def without_cameras(self) -> None:
+        self.cameras = False
+
+    def available_tasks(self) -> list[str]:
+        return list(task_table())
+
+    def make_env(self, task: str, options: Mapping[str, Any]) -> LiberoTaskEnv:
+        return LiberoTaskEnv(task, options, self.cameras)
+
+    def versions(self) -> dict[str, str]:
+        from evalharness.runtime import get_runtime
+
+        return get_runtime("libero").versions()
