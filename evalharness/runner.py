@@ -365,6 +365,9 @@ def prepare(cfg: RunConfig) -> PreparedRun:
         executor.start(len(trials))  # workers start up while the inputs are validated here
         suite = load_adapter(cfg.scenario.adapter)
         check_tasks(suite, cfg.scenario.task_names, cfg.scenario.name)
+        check_scenario = getattr(suite, "check_scenario", None)  # e.g. LIBERO's 50 states
+        if callable(check_scenario):
+            check_scenario(cfg.scenario)
         if service is not None:
             service.wait_ready()  # the policy loads while the workers start
         # fail fast: in-process, a copy of the policy is built here; a served policy is asked

@@ -55,7 +55,10 @@ _COMMANDS = {
     "serve": ("evalharness.cli.serve:serve", "Serve one policy to simulator workers (network)."),
     "train": ("evalharness.cli.train:train", "Train a reference learned policy (needs torch)."),
     "suites": ("evalharness.cli.listing:suites", "List built-in suites, adapters and tasks."),
-    "runtime": ("evalharness.cli.runtime:runtime", "Install the Python runtime of a suite (LIBERO)."),
+    "runtime": (
+        "evalharness.cli.runtime:runtime",
+        "Install the Python runtime of a suite (LIBERO).",
+    ),
     "policies": ("evalharness.cli.listing:policies", "List installed policy plugins."),
 }
 

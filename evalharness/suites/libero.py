@@ -49,11 +49,12 @@ from typing import Any, ClassVar
 import numpy as np
 
 from evalharness.errors import EvalHarnessError
-from evalharness.scenarios import Trial
+from evalharness.scenarios import Scenario, Trial
 from evalharness.suites import StepResult
 
 OPTIONS = {"camera_obs", "cameras", "camera_size", "wait_steps", "control_freq"}
 NOOP = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0])
+INIT_STATES = 50  # per task, in every suite (a test checks the installed files)
 SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10", "libero_90")
 
 
@@ -253,6 +254,16 @@ class LiberoSuite:
 
     def available_tasks(self) -> list[str]:
         return list(task_table())
+
+    def check_scenario(self, scenario: Scenario) -> None:
+        """Refuse more episodes than a task has initial states (before any trial runs)."""
+        for task in scenario.tasks:
+            if task.episodes > INIT_STATES:
+                raise EvalHarnessError(
+                    f"{scenario.source_name}: task {task.name} has {INIT_STATES} initial states"
+                    f" (LIBERO's fixed episodes); episodes must be <= {INIT_STATES},"
+                    f" got {task.episodes}"
+                )
 
     def make_env(self, task: str, options: Mapping[str, Any]) -> LiberoTaskEnv:
         return LiberoTaskEnv(task, options, self.cameras)

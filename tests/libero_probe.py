@@ -1,0 +1,154 @@
+"""Run inside the libero runtime's interpreter by tests/test_libero.py (LIBERO cannot be imported
+in the main environment): env-level checks on real LIBERO envs, printed as one JSON object.
+
+    <runtime python> -I tests/libero_probe.py determinism SCENARIO.toml NOISE_STD
+    <runtime python> -I tests/libero_probe.py tasks
+    <runtime python> -I tests/libero_probe.py cameras TASK SIZE STEPS
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # this checkout's evalharness
+
+import numpy as np
+
+from evalharness.policies.oracle import OraclePolicy
+from evalharness.rollout import run_trial
+from evalharness.scenarios import parse_scenario
+from evalharness.suites.libero import LiberoSuite, load_init_states, task_table
+
+
+def scenario_text(tasks: list[str], episodes: int, trials: int, horizon: int) -> str:
+    return (
+        f'name = "libero-probe"\nadapter = "libero"\nseed = 7\nepisodes = {episodes}\n'
+        f"trials = {trials}\nhorizon = {horizon}\n[options]\ncamera_obs = false\n"
+        + "".join(f'[[tasks]]\nname = "{t}"\n' for t in tasks)
+    )
+
+
+def plan(tasks: list[str], episodes: int, trials: int, horizon: int):
+    return parse_scenario(scenario_text(tasks, episodes, trials, horizon), "probe.toml").trials()
+
+
+def low_dim_bytes(obs: dict) -> bytes:
+    return b"".join(
+        k.encode() + np.asarray(v).tobytes()
+        for k, v in sorted(obs.items())
+        if not k.endswith("_image")
+    )
+
+
+def determinism(path: str, noise: float) -> dict:
+    """For each task of the scenario file: initial observations identical on a fresh env and
+    after a disturbed history, the trials of an episode one scene, its episodes different; the
+    oracle's outcomes in plan order on one env (what `run --workers 2` must reproduce), again in
+    reverse order on the same env, and the first trial alone on a fresh env."""
+    suite = LiberoSuite()
+    suite.without_cameras()
+    trials = parse_scenario(Path(path).read_text(), Path(path).name).trials()
+    out: dict = {"tasks": {}, "outcomes": {}}
+    policy = OraclePolicy(noise_std=noise)
+    rng = np.random.default_rng(1)
+
+    def outcome(record) -> list:
+        return [record.status, record.success, record.steps, dict(record.stages)]
+
+    for task in dict.fromkeys(t.key.task for t in trials):
+        mine = [t for t in trials if t.key.task == task]
+        env = suite.make_env(task, mine[0].options)
+        fresh = {t.key: low_dim_bytes(env.reset(t)) for t in mine}
+        disturbed_equal = True
+        for t in [mine[i] for i in rng.permutation(len(mine))[:2]]:
+            env.reset(mine[-1])
+            for _ in range(5):
+                env.step(rng.uniform(env.action_low, env.action_high))
+            disturbed_equal &= low_dim_bytes(env.reset(t)) == fresh[t.key]
+        by_episode: dict = {}
+        for key, obs in fresh.items():
+            by_episode.setdefault(key.episode, set()).add(obs)
+        forward = [outcome(run_trial(t, env, policy, "libero")) for t in mine]
+        backward = [outcome(run_trial(t, env, policy, "libero")) for t in mine[::-1]][::-1]
+        env.close()
+        env = suite.make_env(task, mine[0].options)
+        alone = outcome(run_trial(mine[0], env, policy, "libero"))
+        env.close()
+        out["tasks"][task] = {
+            "disturbed_equal": disturbed_equal,
+            "episode_scene_shared": all(len(v) == 1 for v in by_episode.values()),
+            "episodes_differ": len({next(iter(v)) for v in by_episode.values()}) == len(by_episode),
+            "reverse_equal": forward == backward,
+            "alone_equal": forward[0] == alone,
+        }
+        for t, o in zip(mine, forward, strict=True):
+            out["outcomes"][f"{t.key.suite}/{t.key.task}/{t.key.episode}/{t.key.trial}"] = o
+    return out
+
+
+def tasks_check() -> dict:
+    """The shipped task table against the installed LIBERO: task map, languages, init states."""
+    import libero.libero as libero_pkg
+
+    root = Path(libero_pkg.__file__).parent
+    spec = importlib.util.spec_from_file_location(
+        "task_map", root / "benchmark" / "libero_suite_task_map.py"
+    )
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    task_map = module.libero_task_map
+    table = task_table()
+    shipped = {s: [t for t, i in table.items() if i["suite"] == s] for s in task_map}
+    # LIBERO's own language function, applied to the file names (benchmark/__init__.py)
+    source = (root / "benchmark" / "__init__.py").read_text()
+    start = source.index("def grab_language_from_filename")
+    end = source.index("\n\n", start)
+    scope: dict = {}
+    exec(source[start:end], scope)
+    languages_equal = all(
+        scope["grab_language_from_filename"](t + ".bddl") == table[t]["language"] for t in table
+    )
+    counts = {
+        t: len(load_init_states(root / "init_files" / i["suite"] / f"{t}.pruned_init"))
+        for t, i in table.items()
+    }
+    return {
+        "task_map_equal": shipped == {s: list(v) for s, v in task_map.items()},
+        "languages_equal": languages_equal,
+        "init_state_counts": sorted(set(counts.values())),
+        "n_tasks": len(table),
+    }
+
+
+def cameras(task: str, size: int, steps: int) -> dict:
+    suite = LiberoSuite()
+    env = suite.make_env(task, {"camera_obs": True, "camera_size": size})
+    trial = plan([task], 1, 1, steps)[0]
+    obs = env.reset(trial)
+    begin = time.perf_counter()
+    for _ in range(steps):
+        obs = env.step(np.zeros(7)).obs
+    elapsed = time.perf_counter() - begin
+    images = {
+        k: [list(np.asarray(v).shape), str(np.asarray(v).dtype), float(np.asarray(v).std())]
+        for k, v in obs.items()
+        if k.endswith("_image")
+    }
+    env.close()
+    return {"images": images, "steps_per_s": steps / elapsed}
+
+
+if __name__ == "__main__":
+    mode, args = sys.argv[1], sys.argv[2:]
+    if mode == "determinism":
+        result = determinism(args[0], float(args[1]))
+    elif mode == "tasks":
+        result = tasks_check()
+    else:
+        result = cameras(args[0], int(args[1]), int(args[2]))
+    print(json.dumps(result))

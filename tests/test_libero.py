@@ -1,0 +1,216 @@
+"""The LIBERO suites on real LIBERO (hf-libero 0.1.4, robosuite 1.4.0) in the libero runtime,
+which the README's test command installs (`evalharness runtime install libero`).
+
+LIBERO cannot be imported here (it needs robosuite 1.4, this environment has 1.5): env-level
+checks run in the runtime's interpreter (tests/libero_probe.py) and report JSON; runs go through
+the CLI, whose workers run in the runtime and query the policy served from this environment."""
+
+from __future__ import annotations
+
+import json
+import os
+import pickle
+import subprocess
+import zipfile
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import pytest
+from conftest import run_cli
+
+from evalharness.record.reader import read_run
+from evalharness.runtime import get_runtime
+
+PROBE = str(Path(__file__).with_name("libero_probe.py"))
+# one pick-and-place task of each suite (the oracle covers them)
+TASKS = {
+    "libero_spatial": "pick_up_the_black_bowl_between_the_plate_and_the_ramekin_and_place_it_on_the_plate",
+    "libero_object": "pick_up_the_alphabet_soup_and_place_it_in_the_basket",
+    "libero_goal": "put_the_bowl_on_the_stove",
+    "libero_10": "STUDY_SCENE1_pick_up_the_book_and_place_it_in_the_back_compartment_of_the_caddy",
+    "libero_90": "KITCHEN_SCENE1_put_the_black_bowl_on_the_plate",
+}
+
+
+def scenario(tasks, episodes=2, trials=2, horizon=30) -> str:
+    return (
+        f'name = "libero-probe"\nadapter = "libero"\nseed = 7\nepisodes = {episodes}\n'
+        f"trials = {trials}\nhorizon = {horizon}\n[options]\ncamera_obs = false\n"
+        + "".join(f'[[tasks]]\nname = "{t}"\n' for t in tasks)
+    )
+
+
+@pytest.fixture(scope="module")
+def runtime():
+    rt = get_runtime("libero")
+    assert rt.status() == "installed", (
+        "the libero runtime is part of the test setup (README): evalharness runtime install libero"
+    )
+    return rt
+
+
+def probe(runtime, *args: str, home: Path | None = None) -> dict:
+    env = runtime.environ()
+    if home is not None:
+        env["HOME"] = str(home)
+    proc = subprocess.run(
+        [str(runtime.python), "-I", PROBE, *args],
+        capture_output=True,
+        text=True,
+        timeout=900,
+        env=env,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return dict(json.loads(proc.stdout.strip().splitlines()[-1]))
+
+
+def outcomes(path: Path) -> dict:
+    frame = read_run(path).trials
+    stages = sorted(c for c in frame.columns if c.startswith("stage."))
+    return {
+        r["key"]: [
+            r["status"],
+            bool(r["success"]),
+            int(r["steps"]),
+            {s.removeprefix("stage."): bool(r[s]) for s in stages if r[s] == r[s]},
+        ]
+        for _, r in frame.iterrows()
+    }
+
+
+def test_every_suite_is_deterministic_across_workers_order_and_history(runtime, tmp_path):
+    """For one task of each LIBERO suite: the same initial observations on a fresh env and after
+    a disturbed history; the trials of an episode share its initial state, episodes differ; the
+    oracle's outcomes (with action noise) identical in plan order, in reverse order, alone on a
+    fresh env (in one process, in the runtime) and through `run --workers 2` (two runtime
+    workers, the policy served from this environment)."""
+    halves = [list(TASKS.values())[:3], list(TASKS.values())[3:]]
+    files = []
+    for i, tasks in enumerate(halves):
+        files.append(tmp_path / f"probe-{i}.toml")
+        files[-1].write_text(scenario(tasks))
+    home = tmp_path / "home"
+    home.mkdir()
+    with ThreadPoolExecutor(2) as pool:  # one runtime process per core
+        results = list(
+            pool.map(lambda f: probe(runtime, "determinism", str(f), "0.3", home=home), files)
+        )
+    checks = {task: r for result in results for task, r in result["tasks"].items()}
+    assert set(checks) == set(TASKS.values())
+    for task, check in checks.items():
+        assert all(check.values()), (task, check)
+    in_process = {k: v for result in results for k, v in result["outcomes"].items()}
+
+    suite = tmp_path / "libero-probe.toml"
+    suite.write_text(scenario(list(TASKS.values())))
+    out = tmp_path / "served.mcap"
+    proc = run_cli(
+        "run",
+        "--policy",
+        "plugin:oracle",
+        "--policy-arg",
+        "noise_std=0.3",
+        "--suite",
+        str(suite),
+        "--workers",
+        "2",
+        "-o",
+        str(out),
+        "--quiet",
+        env={"HOME": str(home)},
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert outcomes(out) == in_process
+    assert len(in_process) == 20
+    run = read_run(out)
+    assert run.complete
+    assert run.info["versions"]["robosuite"] == "1.4.0"
+    assert run.info["versions"]["hf-libero"] == "0.1.4"
+    assert not (home / ".libero").exists()  # LIBERO's config stays inside the runtime
+
+
+def test_task_table_and_initial_states_match_the_installed_libero(runtime):
+    result = probe(runtime, "tasks")
+    assert result["task_map_equal"] and result["languages_equal"]
+    assert result["n_tasks"] == 130
+    assert result["init_state_counts"] == [50]  # every task: LIBERO's 50 fixed initial states
+
+
+def test_cameras_give_images_of_the_requested_size(runtime):
+    result = probe(runtime, "cameras", TASKS["libero_object"], "128", "20")
+    images = result["images"]
+    assert set(images) == {"agentview_image", "robot0_eye_in_hand_image"}
+    for shape, dtype, spread in images.values():
+        assert shape == [128, 128, 3] and dtype == "uint8" and spread > 1.0  # not blank
+    print(f"cameras 2 x 128 px: {result['steps_per_s']:.1f} steps/s")
+
+
+def test_the_runtime_records_the_assets_provenance(runtime):
+    provenance = runtime.marker()["provenance"]
+    assert provenance["checked"] == provenance["identical"] == 585
+    assert provenance["upstream"].startswith(
+        "https://github.com/Lifelong-Robot-Learning/LIBERO@8f1084e"
+    )
+
+
+def test_a_missing_runtime_is_one_clear_error(tmp_path):
+    proc = run_cli(
+        "run",
+        "--policy",
+        "plugin:oracle",
+        "--suite",
+        "libero-object",
+        "-o",
+        str(tmp_path / "x.mcap"),
+        env={"EVALHARNESS_RUNTIMES": str(tmp_path / "none")},
+    )
+    assert proc.returncode == 2, proc.stderr
+    assert "evalharness runtime install libero" in proc.stderr and "Traceback" not in proc.stderr
+    assert not (tmp_path / "x.mcap").exists()
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--tasks", "open_the_middle_drawer_of_the_cabinet"], "no scripted expert"),
+        (["--executor", "ray"], "local executor only"),
+        (["--episodes", "51", "--tasks", TASKS["libero_goal"]], "50 initial states"),
+    ],
+)
+def test_what_libero_cannot_run_is_refused(runtime, tmp_path, args, message):
+    proc = run_cli(
+        "run",
+        "--policy",
+        "plugin:oracle",
+        "--suite",
+        "libero-goal",
+        *args,
+        "-o",
+        str(tmp_path / "x.mcap"),
+        "--quiet",
+    )
+    assert proc.returncode == 2, proc.stderr
+    assert message in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_init_states_are_read_without_unpickling_objects(tmp_path):
+    """The .pruned_init files are NumPy arrays pickled in torch's zip format; the loader allows
+    only NumPy's array constructors (no torch, no arbitrary code from a file)."""
+    import numpy as np
+
+    from evalharness.suites.libero import load_init_states
+
+    good = tmp_path / "good.pruned_init"
+    with zipfile.ZipFile(good, "w") as z:
+        z.writestr("archive/data.pkl", pickle.dumps(np.arange(6.0).reshape(2, 3), protocol=2))
+    assert load_init_states(good).tolist() == [[0.0, 1.0, 2.0], [3.0, 4.0, 5.0]]
+
+    class Evil:
+        def __reduce__(self):
+            return (os.system, ("true",))
+
+    bad = tmp_path / "bad.pruned_init"
+    with zipfile.ZipFile(bad, "w") as z:
+        z.writestr("archive/data.pkl", pickle.dumps(Evil(), protocol=2))
+    with pytest.raises(pickle.UnpicklingError, match="refused"):
+        load_init_states(bad)
