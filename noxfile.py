@@ -17,6 +17,7 @@ def tests(session: nox.Session) -> None:
         TEST_PLUGIN,
     )
     session.run("npm", "ci", "--silent", "--prefix", "tests/node", external=True)
+    session.run("evalharness", "runtime", "install", "libero")
     session.run("python", "-m", "pytest", "-q", *session.posargs)
 
 
@@ -42,3 +43,5 @@ def bench(session: nox.Session) -> None:
     session.run("python", "tests/benchmarks/bench_sequential.py")
     session.run("python", "tests/benchmarks/bench_read.py")
     session.run("python", "tests/benchmarks/bench_ray.py")
+    session.run("evalharness", "runtime", "install", "libero")
+    session.run("python", "tests/benchmarks/bench_libero.py")

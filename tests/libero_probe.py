@@ -2,8 +2,9 @@
 in the main environment): env-level checks on real LIBERO envs, printed as one JSON object.
 
     <runtime python> -I tests/libero_probe.py determinism SCENARIO.toml NOISE_STD
+    <runtime python> -I tests/libero_probe.py loop SCENARIO.toml NOISE_STD
     <runtime python> -I tests/libero_probe.py tasks
-    <runtime python> -I tests/libero_probe.py cameras TASK SIZE STEPS
+    <runtime python> -I tests/libero_probe.py cameras TASK SIZE|default|off STEPS [RESETS]
 """
 
 from __future__ import annotations
@@ -90,6 +91,23 @@ def determinism(path: str, noise: float) -> dict:
     return out
 
 
+def loop(path: str, noise: float) -> dict:
+    """The scenario's trials in plan order with the oracle, one env per task, in this process:
+    the baseline the benchmark compares `evalharness run` with."""
+    suite = LiberoSuite()
+    suite.without_cameras()
+    trials = parse_scenario(Path(path).read_text(), Path(path).name).trials()
+    policy = OraclePolicy(noise_std=noise)
+    begin = time.perf_counter()
+    envs: dict = {}
+    successes = 0
+    for t in trials:
+        if t.key.task not in envs:
+            envs[t.key.task] = suite.make_env(t.key.task, t.options)
+        successes += run_trial(t, envs[t.key.task], policy, "libero").success
+    return {"trials": len(trials), "seconds": time.perf_counter() - begin, "successes": successes}
+
+
 def tasks_check() -> dict:
     """The shipped task table against the installed LIBERO: task map, languages, init states."""
     import libero.libero as libero_pkg
@@ -125,11 +143,19 @@ def tasks_check() -> dict:
     }
 
 
-def cameras(task: str, size: int, steps: int) -> dict:
+def cameras(task: str, size: str, steps: int, resets: int = 1) -> dict:
+    """size: the camera size, "default" (the adapter's), or "off" (no cameras). The mean reset
+    time over `resets` resets, then the step rate and the last images."""
     suite = LiberoSuite()
-    env = suite.make_env(task, {"camera_obs": True, "camera_size": size})
+    options: dict = {"camera_obs": size != "off"}
+    if size not in ("off", "default"):
+        options["camera_size"] = int(size)
+    env = suite.make_env(task, options)
     trial = plan([task], 1, 1, steps)[0]
-    obs = env.reset(trial)
+    begin = time.perf_counter()
+    for _ in range(resets):
+        obs = env.reset(trial)
+    reset_s = (time.perf_counter() - begin) / resets
     begin = time.perf_counter()
     for _ in range(steps):
         obs = env.step(np.zeros(7)).obs
@@ -140,15 +166,24 @@ def cameras(task: str, size: int, steps: int) -> dict:
         if k.endswith("_image")
     }
     env.close()
-    return {"images": images, "steps_per_s": steps / elapsed}
+    return {
+        "images": images,
+        "steps_per_s": steps / elapsed,
+        "reset_s": reset_s,
+        "keys": sorted(obs),
+        "state": [float(x) for x in obs["state"]],
+        "eef": [float(x) for x in [*obs["robot0_eef_pos"], *obs["robot0_gripper_qpos"]]],
+    }
 
 
 if __name__ == "__main__":
     mode, args = sys.argv[1], sys.argv[2:]
     if mode == "determinism":
         result = determinism(args[0], float(args[1]))
+    elif mode == "loop":
+        result = loop(args[0], float(args[1]))
     elif mode == "tasks":
         result = tasks_check()
     else:
-        result = cameras(args[0], int(args[1]), int(args[2]))
+        result = cameras(args[0], args[1], int(args[2]), int(args[3]) if len(args) > 3 else 1)
     print(json.dumps(result))

@@ -10,13 +10,14 @@ from __future__ import annotations
 import json
 import os
 import pickle
+import re
 import subprocess
 import zipfile
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import pytest
-from conftest import run_cli
+from conftest import ROOT, run_cli
 
 from evalharness.record.reader import read_run
 from evalharness.runtime import get_runtime
@@ -127,6 +128,8 @@ def test_every_suite_is_deterministic_across_workers_order_and_history(runtime, 
     assert run.info["versions"]["robosuite"] == "1.4.0"
     assert run.info["versions"]["hf-libero"] == "0.1.4"
     assert not (home / ".libero").exists()  # LIBERO's config stays inside the runtime
+    proc = run_cli("replay", str(out), "--all", "-o", str(tmp_path / "replay.mcap"))
+    assert proc.returncode == 2 and "not supported yet" in proc.stderr, proc.stderr
 
 
 def test_task_table_and_initial_states_match_the_installed_libero(runtime):
@@ -136,13 +139,78 @@ def test_task_table_and_initial_states_match_the_installed_libero(runtime):
     assert result["init_state_counts"] == [50]  # every task: LIBERO's 50 fixed initial states
 
 
-def test_cameras_give_images_of_the_requested_size(runtime):
-    result = probe(runtime, "cameras", TASKS["libero_object"], "128", "20")
+def test_cameras_give_the_standard_images_by_default(runtime):
+    result = probe(runtime, "cameras", TASKS["libero_object"], "default", "10")
     images = result["images"]
     assert set(images) == {"agentview_image", "robot0_eye_in_hand_image"}
     for shape, dtype, spread in images.values():
-        assert shape == [128, 128, 3] and dtype == "uint8" and spread > 1.0  # not blank
-    print(f"cameras 2 x 128 px: {result['steps_per_s']:.1f} steps/s")
+        assert shape == [256, 256, 3] and dtype == "uint8" and spread > 1.0  # not blank
+    off = probe(runtime, "cameras", TASKS["libero_object"], "off", "5")
+    assert off["images"] == {}
+    # the README's observation layout (its LIBERO bullet) is what the adapter returns
+    readme = (ROOT / "README.md").read_text()
+    section = readme.split("### Observations")[1].split("\n## ")[0]
+    bullet = section.split("* LIBERO (`libero`):")[1].split("\n* ")[0].split("\n\n")[0]
+    documented = {k for k in re.findall(r"`([a-z0-9_]+)`", bullet)}
+    assert documented <= set(result["keys"]), documented - set(result["keys"])
+    assert {"agentview_image", "state", "grasp_pos", "target_pos", "object_pos"} <= documented
+    state, eef = off["state"], off["eef"]
+    assert len(state) == 8 and state[:3] == eef[:3] and state[6:] == eef[3:]
+
+
+IMAGE_POLICY = '''
+import numpy as np
+
+class ReadsImages:
+    """Fails its trial unless it gets both camera images of the scenario's size."""
+
+    def __init__(self, checkpoint=None):
+        pass
+
+    def reset(self, ctx):
+        self.instruction = ctx.instruction
+
+    def act(self, obs):
+        for name in ("agentview_image", "robot0_eye_in_hand_image"):
+            image = obs[name]
+            assert image.shape == (64, 64, 3) and image.dtype == np.uint8, (name, image.shape)
+        assert obs["state"].shape == (8,) and self.instruction.startswith("pick up the")
+        return np.zeros(7)
+'''
+
+
+def test_a_policy_that_reads_images_gets_them_through_the_service(runtime, tmp_path):
+    plugin = tmp_path / "reads_images.py"
+    plugin.write_text(IMAGE_POLICY)
+    suite = tmp_path / "images.toml"
+    suite.write_text(
+        scenario([TASKS["libero_object"]], episodes=1, trials=1, horizon=3).replace(
+            "camera_obs = false", "camera_obs = true\ncamera_size = 64"
+        )
+    )
+    out = tmp_path / "images.mcap"
+    proc = run_cli(
+        "run", "--policy", f"{plugin}:ReadsImages", "--suite", str(suite), "-o", str(out), "--quiet"
+    )
+    assert proc.returncode == 0, proc.stderr
+    frame = read_run(out).trials
+    assert list(frame["status"]) == ["ok"] and list(frame["steps"]) == [3], frame["error"]
+
+
+def test_the_oracle_covers_the_pick_and_place_goals():
+    """The README's counts: 97 tasks put one object in or on another."""
+    from collections import Counter
+
+    from evalharness.suites.libero import pick_and_place, task_table
+
+    covered = Counter(i["suite"] for t, i in task_table().items() if pick_and_place(t))
+    assert covered == {
+        "libero_spatial": 10,
+        "libero_object": 10,
+        "libero_goal": 8,
+        "libero_10": 1,
+        "libero_90": 68,
+    }
 
 
 def test_the_runtime_records_the_assets_provenance(runtime):

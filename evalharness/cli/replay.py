@@ -106,11 +106,18 @@ def replay(
     from evalharness.record.reader import read_run
     from evalharness.replay import ReplayMismatch, check_policy, planned_trials, select
     from evalharness.replay import replay as do_replay
-    from evalharness.suites import load_adapter
+    from evalharness.suites import adapter_runtime, load_adapter
 
     run = read_run(run_file)
     if run.damaged:
         click.echo(f"warning: {run_file}: {run.state()}", err=True)
+    adapter = run.info["suite"]["adapter"]
+    if adapter_runtime(adapter) is not None:
+        raise EvalHarnessError(
+            f"replay of {adapter} trials is not supported yet: they run in the"
+            f" {adapter_runtime(adapter)} runtime's interpreter, and replay records the steps"
+            " in this one"
+        )
     plan = planned_trials(run)  # the scenario rebuilds the recorded trial set, before any work
     chosen = select(run, plan, keys, failures, every)
     if not chosen:

@@ -27,10 +27,14 @@ class PickPlaceExpert:
         carry_height: float = 0.15,
         grasp_offset: float = 0.0,
         center_key: str | None = None,
+        descend_speed: float = 1.0,
     ) -> None:
         """center_key: an observation holding the position of the part that must end up over
-        the target when the grasp point is off-centre (the square nut's handle vs. its ring)."""
+        the target when the grasp point is off-centre (the square nut's handle vs. its ring).
+        descend_speed: the largest vertical action while descending onto the object (1: full
+        speed; slower keeps the fingers centred on a tall object)."""
         self.center_key = center_key
+        self.descend_speed = descend_speed
         self.lift_height = lift_height
         self.place_height = place_height
         self.carry_height = carry_height
@@ -83,6 +87,8 @@ class PickPlaceExpert:
             goal = eef
         action = np.zeros(7)
         action[:3] = np.clip((goal - eef) / STEP, -1.0, 1.0)
+        if self.phase == 1:
+            action[2] = max(action[2], -self.descend_speed)
         action[6] = gripper
         return action
 
@@ -155,12 +161,20 @@ def robosuite_expert(task: str) -> PickPlaceExpert | DoorExpert:
 
 def libero_expert(task: str) -> PickPlaceExpert:
     """The pick-and-place machine for a LIBERO task whose goal puts one object in or on another
-    (the adapter's ``grasp_pos``: the object's body origin, ``target_pos``: the region or object
-    it goes to); EvalHarnessError for other goals. Its success varies with the object's shape
-    (it grasps at the body origin, straight down, without re-orienting): see the README."""
+    (the adapter's ``grasp_pos``: the object's origin, or its rim when it is wider than the open
+    gripper; ``object_pos``; ``target_pos``: the region or object it goes to), straight down,
+    without re-orienting; EvalHarnessError for other goals."""
     from evalharness.errors import EvalHarnessError
     from evalharness.suites.libero import pick_and_place
 
     if pick_and_place(task) is None:
         raise EvalHarnessError(f"oracle: no scripted expert for LIBERO task {task!r}")
-    return PickPlaceExpert(lift_height=0.15, place_height=0.08, carry_height=0.15)
+    # high enough to carry a bottle held by its cap over the basket's rim; slow descent keeps
+    # the fingers centred; the target is shifted by the rim offset (bowls held by the rim)
+    return PickPlaceExpert(
+        lift_height=0.25,
+        place_height=0.15,
+        carry_height=0.3,
+        descend_speed=0.25,
+        center_key="object_pos",
+    )

@@ -134,6 +134,18 @@ def _axis_angle(quat: np.ndarray) -> np.ndarray:
     return q[:3] * 2.0 * np.arccos(w) / den
 
 
+def _quat_to_matrix(quat: np.ndarray) -> np.ndarray:
+    """x y z w quaternion -> rotation matrix."""
+    x, y, z, w = np.asarray(quat, dtype=np.float64) / np.linalg.norm(quat)
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
 class LiberoTaskEnv:
     def __init__(self, task: str, options: Mapping[str, Any], cameras: bool = True) -> None:
         unknown = set(options) - OPTIONS
@@ -170,6 +182,7 @@ class LiberoTaskEnv:
         self.action_low = -np.ones(7)
         self.action_high = np.ones(7)
         self._start_z = 0.0
+        self._grasp_offset = np.zeros(3)
 
     @property
     def episodes(self) -> int:
@@ -190,7 +203,37 @@ class LiberoTaskEnv:
             obs, _reward, _done, _info = env.step(NOOP)
         if self.target is not None:
             self._start_z = float(self._pos(self.target[0])[2])
+            self._grasp_offset = self._rim_offset(self.target[0], obs)
         return self._augment(obs)
+
+    def _rim_offset(self, name: str, obs: Mapping[str, Any]) -> np.ndarray:
+        """Where to grasp an object wider than the open gripper (a bowl, a plate): on its rim,
+        along the fingers' closing axis, 1.5 cm inside its collision extent and below its top;
+        narrower objects are grasped at their body origin (zero offset)."""
+        inner = self._env.env
+        model, data = inner.sim.model._model, inner.sim.data._data
+        body = inner.obj_body_id[name]
+        geoms = np.flatnonzero(
+            (model.body_rootid[model.geom_bodyid] == body) & (model.geom_contype != 0)
+        )
+        if len(geoms) == 0:
+            return np.zeros(3)
+        signs = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)])
+        corners = model.geom_aabb[geoms, None, :3] + signs[None] * model.geom_aabb[geoms, None, 3:]
+        rotations = data.geom_xmat[geoms].reshape(-1, 3, 3)
+        world = np.einsum("gij,gkj->gki", rotations, corners) + data.geom_xpos[geoms, None]
+        low, high = world.reshape(-1, 3).min(0), world.reshape(-1, 3).max(0)
+        origin = self._pos(name)
+        fingers = _quat_to_matrix(obs["robot0_eef_quat"])[:, 1]  # the fingers slide along y
+        fingers[2] = 0.0
+        fingers /= np.linalg.norm(fingers)
+        half = float(np.abs((high - low) / 2 @ np.abs(fingers)))
+        if half < 0.035:  # fits between the open fingers (4 cm each side)
+            return np.zeros(3)
+        center = (low + high) / 2
+        point = center + fingers * (half - 0.015)
+        point[2] = high[2] - 0.015
+        return np.asarray(point - origin)
 
     def _pos(self, name: str) -> np.ndarray:
         return np.array(self._env.env.object_states_dict[name].get_geom_state()["pos"])
@@ -205,7 +248,8 @@ class LiberoTaskEnv:
             ]
         )
         if self.target is not None:
-            obs["grasp_pos"] = self._pos(self.target[0])
+            obs["object_pos"] = self._pos(self.target[0])
+            obs["grasp_pos"] = obs["object_pos"] + self._grasp_offset
             obs["target_pos"] = self._pos(self.target[1])
         return obs
 
