@@ -438,6 +438,54 @@ def stage_rows(
 
 
 @dataclass(frozen=True)
+class StageTest:
+    """Per-stage paired McNemar tests of one run against the baseline (protocol §5), over the
+    paired trials that report every stage flag on both sides (n).
+
+    reached: (stage, rate_base, rate_other, McNemarResult) for "reached this stage and every
+        earlier one" (unconditional; the last entry is success, i.e. overall).
+    chain: (stage, n_pairs, rate_base, rate_other, McNemarResult): the stage given the previous
+        one, over the pairs in which both runs reached the previous stage (the conditional
+        chain, tested on the pairs where the question is asked of both)."""
+
+    run: str
+    n: int
+    reached: tuple[tuple[str, float, float, McNemarResult], ...]
+    chain: tuple[tuple[str, int, float, float, McNemarResult], ...]
+
+
+def stage_tests(
+    pairing: Pairing, names: Sequence[str], run: str, method: str, threshold: int
+) -> StageTest | None:
+    """The per-stage paired tests of a pairing (see StageTest); None without stage flags."""
+    f = pairing.frame
+    cols = [(f"stage.{s}_base", f"stage.{s}_other") for s in names]
+    if not cols or any(c not in f.columns for pair in cols for c in pair):
+        return None
+    f = f.dropna(subset=[c for pair in cols for c in pair])
+    if len(f) == 0:
+        return None
+    flags_b = [f[b].to_numpy(bool) for b, _ in cols] + [f["success_base"].to_numpy(bool)]
+    flags_o = [f[o].to_numpy(bool) for _, o in cols] + [f["success_other"].to_numpy(bool)]
+    labels = [*names, "success"]
+    reached, chain = [], []
+    prev_b = prev_o = np.ones(len(f), dtype=bool)
+    for label, fb, fo in zip(labels, flags_b, flags_o, strict=True):
+        now_b, now_o = prev_b & fb, prev_o & fo
+        test = mcnemar(int((now_b & ~now_o).sum()), int((~now_b & now_o).sum()), method, threshold)
+        reached.append((label, float(now_b.mean()), float(now_o.mean()), test))
+        both = prev_b & prev_o  # the pairs asked "given the previous stage" on both sides
+        k = int(both.sum())
+        cb, co = fb[both], fo[both]
+        test = mcnemar(int((cb & ~co).sum()), int((~cb & co).sum()), method, threshold)
+        rate_b = float(cb.mean()) if k else float("nan")
+        rate_o = float(co.mean()) if k else float("nan")
+        chain.append((label, k, rate_b, rate_o, test))
+        prev_b, prev_o = now_b, now_o
+    return StageTest(run, len(f), tuple(reached), tuple(chain))
+
+
+@dataclass(frozen=True)
 class CompareReport:
     """A baseline run compared with one or more other runs."""
 
@@ -447,6 +495,7 @@ class CompareReport:
     stages: tuple[StageRow, ...] = ()
     alpha: float = 0.05
     inference: str = "scenes"
+    stage_tests: tuple[StageTest, ...] = ()
 
 
 def stage_names(frame: pd.DataFrame) -> list[str]:
@@ -511,6 +560,11 @@ def compare_runs(
         comparisons.append(replace(comparison, sequential=decision))
     stages = []
     names = stage_names(baseline.trials)
+    tests = []
+    for comparison in comparisons if names else []:
+        test = stage_tests(comparison.pairing, names, comparison.run, method, threshold)
+        if test is not None:
+            tests.append(test)
     if names and comparisons:
         keys = comparisons[0].pairing.frame["key"]
         for run in (baseline, *others):
@@ -522,7 +576,7 @@ def compare_runs(
             if row is not None:
                 stages.append(row)
     return CompareReport(
-        baseline, tuple(comparisons), tuple(others), tuple(stages), alpha, inference
+        baseline, tuple(comparisons), tuple(others), tuple(stages), alpha, inference, tuple(tests)
     )
 
 

@@ -309,6 +309,11 @@ def prepare(cfg: RunConfig) -> PreparedRun:
     if cfg.max_errors is not None and cfg.max_errors < 0:
         raise EvalHarnessError(f"--max-errors must be >= 0, got {cfg.max_errors}")
     check_options(cfg.scenario)
+    if cfg.scenario.adapter == "manual":
+        raise EvalHarnessError(
+            f"{cfg.scenario.source_name} is a real-robot scenario (adapter manual): record its"
+            " trials with `evalharness record`"
+        )
     remote = cfg.policy.startswith("remote:")
     runtime = _runtime_of(cfg)
     if runtime is not None and not remote and not cfg.policy_service:

@@ -332,6 +332,20 @@ def _bad_invocations(tmp_path):
         ],
         "suites": [["suites", "--tasks", "nope"], ["suites", "--bogus"]],
         "policies": [["policies", "extra"]],
+        "record": [
+            ["record", "examples/real-robot/g1-pick-place.toml", "--out-dir", str(tmp_path / "r")],
+            ["record", "import", str(tmp_path / "none.csv"), "--suite", "smoke", "--out-dir", "x"],
+            [
+                "record",
+                "import",
+                str(good),
+                "--suite",
+                str(ROOT / "examples/real-robot/g1-pick-place.toml"),
+                "--out-dir",
+                str(tmp_path / "r"),
+            ],
+            ["record", "nope.toml", "--policies", "a,b", "--out-dir", str(tmp_path / "r")],
+        ],
         "runtime": [
             ["runtime", "install", "libro"],
             ["runtime", "install"],

@@ -52,6 +52,7 @@ _COMMANDS = {
     "sweep": ("evalharness.cli.studies:sweep", "Scan checkpoints; confirm the best on new seeds."),
     "variance": ("evalharness.cli.studies:variance", "Spread of success over repeated runs."),
     "replay": ("evalharness.cli.replay:replay", "Re-run recorded trials; record every step."),
+    "record": ("evalharness.cli.record:record", "Record real-robot trials (operator or CSV)."),
     "serve": ("evalharness.cli.serve:serve", "Serve one policy to simulator workers (network)."),
     "train": ("evalharness.cli.train:train", "Train a reference learned policy (needs torch)."),
     "suites": ("evalharness.cli.listing:suites", "List built-in suites, adapters and tasks."),

@@ -178,6 +178,47 @@ def _stage_scope(report: CompareReport) -> str:
     return text + "; - = no trial reached the previous stage."
 
 
+def _stage_test_table(test: Any) -> tuple[list[str], list[list[str]]]:
+    headers = [
+        "stage",
+        "reached: baseline %",
+        "other %",
+        "p",
+        "chain: pairs",
+        "baseline %",
+        "other %",
+        "p",
+    ]
+    body = []
+    for (name, rb, ro, t), (_, k, cb, co, tc) in zip(test.reached, test.chain, strict=True):
+        label = "success (overall)" if name == "success" else name
+        body.append(
+            [
+                label,
+                pct(rb),
+                pct(ro),
+                f"{_p(t.p_value)} ({t.method})",
+                str(k),
+                pct(cb),
+                pct(co),
+                f"{_p(tc.p_value)} ({tc.method})",
+            ]
+        )
+    return headers, body
+
+
+STAGE_TEST_NOTE = (
+    "paired McNemar per stage against the baseline, over the n paired trials that report every"
+    " stage flag; reached: the trials that reached this stage and every earlier one"
+    " (unconditional; success = overall); chain: the stage given the previous one, tested over"
+    " the pairs in which both runs reached the previous stage (the conditional chain)."
+)
+
+
+def _stage_test_title(test: Any) -> str:
+    return f"stage tests: {test.run} vs baseline (n = {test.n} paired trials)"
+
+
 STAGE_NOTE = (
     "each stage rate is conditional on the previous stage (x | y: P(x given y)); n: the paired"
     " trials that report every stage flag (tasks without one of the flags are left out);"
@@ -202,6 +243,15 @@ def render_text(report: CompareReport) -> str:
             STAGE_NOTE,
             _stage_scope(report),
         ]
+    for test in report.stage_tests:
+        headers, body = _stage_test_table(test)
+        out += [
+            "",
+            _stage_test_title(test) + ":",
+            render(headers, body, align="l" + "r" * (len(headers) - 1)),
+        ]
+    if report.stage_tests:
+        out.append(STAGE_TEST_NOTE)
     return "\n".join(out)
 
 
@@ -223,6 +273,12 @@ def render_markdown(report: CompareReport) -> str:
             "",
             _stage_scope(report)[0].upper() + _stage_scope(report)[1:],
         ]
+    for test in report.stage_tests:
+        headers, body = _stage_test_table(test)
+        out += ["", f"**{_stage_test_title(test)[0].upper() + _stage_test_title(test)[1:]}**"]
+        out += ["", md_table(headers, body)]
+    if report.stage_tests:
+        out += ["", STAGE_TEST_NOTE[0].upper() + STAGE_TEST_NOTE[1:]]
     return "\n".join(out) + "\n"
 
 
@@ -259,6 +315,12 @@ def render_html(report: CompareReport) -> str:
         parts.append(_html_table(headers, body))
         parts.append(f"<p>{escape(STAGE_NOTE[0].upper() + STAGE_NOTE[1:])}</p>")
         parts.append(f"<p>{escape(_stage_scope(report))}</p>")
+    for test in report.stage_tests:
+        headers, body = _stage_test_table(test)
+        parts.append(f"<p><b>{escape(_stage_test_title(test))}</b></p>")
+        parts.append(_html_table(headers, body))
+    if report.stage_tests:
+        parts.append(f"<p>{escape(STAGE_TEST_NOTE[0].upper() + STAGE_TEST_NOTE[1:])}</p>")
     return "\n".join([*parts, "</body></html>", ""])
 
 
@@ -477,6 +539,38 @@ def report_json(report: CompareReport) -> dict[str, Any]:
                     "success": s.success,
                 }
                 for s in report.stages
+            ],
+            "stage_tests": [
+                {
+                    "run": t.run,
+                    "n": t.n,
+                    "reached": [
+                        {
+                            "stage": name,
+                            "rate_baseline": rb,
+                            "rate_other": ro,
+                            "b": test.b,
+                            "c": test.c,
+                            "p_value": test.p_value,
+                            "method": test.method,
+                        }
+                        for name, rb, ro, test in t.reached
+                    ],
+                    "chain": [
+                        {
+                            "stage": name,
+                            "pairs": k,
+                            "rate_baseline": cb,
+                            "rate_other": co,
+                            "b": test.b,
+                            "c": test.c,
+                            "p_value": test.p_value,
+                            "method": test.method,
+                        }
+                        for name, k, cb, co, test in t.chain
+                    ],
+                }
+                for t in report.stage_tests
             ],
         }
     )

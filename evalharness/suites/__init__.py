@@ -116,6 +116,13 @@ ADAPTERS: dict[str, AdapterInfo] = {
         "libero",
         runtime="libero",
     ),
+    "manual": AdapterInfo(
+        "manual",
+        "evalharness.suites.manual:ManualSuite",
+        "nothing (part of evalharness)",
+        "real-robot trials recorded by an operator (`evalharness record`)",
+        "evalharness",
+    ),
 }
 
 
