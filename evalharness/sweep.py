@@ -14,10 +14,16 @@ from typing import Any
 
 import numpy as np
 
+from evalharness.analysis.summary import (
+    POOLED,
+    TASK_MEAN,
+    TaskSummary,
+    frame_outcomes,
+    summarize,
+)
 from evalharness.errors import EvalHarnessError
 from evalharness.outputs import ensure_dir
 from evalharness.record.reader import read_run
-from evalharness.report.summary import POOLED, TASK_MEAN, TaskSummary, frame_outcomes, summarize
 from evalharness.runner import RunConfig, check_usable, execute, prepare
 from evalharness.scenarios import Scenario
 

@@ -17,9 +17,9 @@ import pytest
 from helpers import SCENARIO, write_run
 from markdown_it import MarkdownIt
 
+from evalharness.analysis.summary import summarize
 from evalharness.compare import stage_rows
 from evalharness.record.reader import read_run
-from evalharness.report.summary import summarize
 
 HERE = Path(__file__).parent
 ROOT = HERE.parent
@@ -1038,3 +1038,24 @@ def test_robosuite_import_advice_is_silenced(tmp_path, cli):
 def test_ci_runs_the_type_check():
     ci = (ROOT / ".ci" / "run").read_text()
     assert "mypy" in ci and "set -euo pipefail" in ci
+
+
+def test_data_flows_one_way_record_analysis_report():
+    """report/ renders and nothing else: no module outside report/ and cli/ imports it (the
+    per-task summary and correlations live in analysis/, below the renderers)."""
+    import ast
+
+    package = ROOT / "evalharness"
+    offenders = []
+    for path in package.rglob("*.py"):
+        rel = path.relative_to(package).parts
+        if rel[0] in ("report", "cli"):
+            continue
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = []
+            if isinstance(node, ast.ImportFrom) and node.module:
+                names = [node.module]
+            elif isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            offenders += [f"{path.name}: {n}" for n in names if n.startswith("evalharness.report")]
+    assert offenders == []

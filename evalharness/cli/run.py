@@ -148,8 +148,9 @@ def run(
     Example:
       evalharness run --policy plugin:oracle --suite metaworld-mt10 --episodes 2 --trials 3
     """
+    from evalharness.analysis.summary import summarize
     from evalharness.errors import EvalHarnessError
-    from evalharness.report.summary import render_summary, summarize
+    from evalharness.report.summary import render_summary
     from evalharness.runner import check_usable, error_groups, execute, format_error_groups, prepare
     from evalharness.sequential import describe
 

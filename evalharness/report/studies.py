@@ -6,7 +6,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from evalharness.report.summary import POOLED, TASK_MEAN
+from evalharness.analysis.summary import POOLED, TASK_MEAN
 from evalharness.report.tables import md_table, pct, render
 from evalharness.sweep import SweepResult
 from evalharness.variance import VarianceRow
