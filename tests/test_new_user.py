@@ -332,6 +332,18 @@ def _bad_invocations(tmp_path):
         ],
         "suites": [["suites", "--tasks", "nope"], ["suites", "--bogus"]],
         "policies": [["policies", "extra"]],
+        "report": [
+            ["report", str(good), str(good), "-o", str(tmp_path / "r.txt")],
+            ["report", str(good), "-o", str(tmp_path / "r.html")],
+            ["report", str(good), str(tmp_path / "missing.mcap"), "-o", str(tmp_path / "r.html")],
+            ["report", str(good), str(good)],
+        ],
+        "correlate": [
+            ["correlate", str(good), "--metric", "nope"],
+            ["correlate", str(good)],
+            ["correlate", str(tmp_path / "missing.mcap"), "--metric", "x"],
+            ["correlate", str(good), "--metric", "x", "--by", "scene"],
+        ],
         "record": [
             ["record", "examples/real-robot/g1-pick-place.toml", "--out-dir", str(tmp_path / "r")],
             ["record", "import", str(tmp_path / "none.csv"), "--suite", "smoke", "--out-dir", "x"],

@@ -46,8 +46,13 @@ def exit_codes(*codes: int) -> str:
 _COMMANDS = {
     "run": ("evalharness.cli.run:run", "Evaluate a policy on a suite and record a run file."),
     "compare": ("evalharness.cli.compare:compare", "Compare runs trial by trial (McNemar)."),
+    "report": ("evalharness.cli.report:report", "A self-contained HTML report of a comparison."),
     "gate": ("evalharness.cli.gate:gate", "Fail a build on a significant regression."),
     "inspect": ("evalharness.cli.inspect:inspect_cmd", "Show what a run file holds."),
+    "correlate": (
+        "evalharness.cli.correlate:correlate",
+        "Correlate a recorded metric with success.",
+    ),
     "plan": ("evalharness.cli.plan:plan", "Pairs needed to detect a difference (power)."),
     "sweep": ("evalharness.cli.studies:sweep", "Scan checkpoints; confirm the best on new seeds."),
     "variance": ("evalharness.cli.studies:variance", "Spread of success over repeated runs."),

@@ -39,7 +39,8 @@ BLOCK = 8  # rows of every network evaluation (see LearnedPolicy)
 class LearnedPolicy:
     """A trained flow-matching policy. All randomness comes from ``ctx.noise``: the initial
     action noise of every chunk and the geometric reconstruction noise (``geom_noise``, metres
-    of Gaussian error on the 3D points; recorded per trial as the metric ``geom_rmse``).
+    of Gaussian error on the 3D points, or ``geom_noise_by_episode``, one value per episode;
+    recorded per trial as the metrics ``geom_rmse`` and ``geom_noise_std``).
 
     Batched and batch-invariant: ``act_batch`` evaluates the network on blocks of exactly
     ``BLOCK`` rows, padding the last block with zeros, and ``act`` is a batch of one. A batched
@@ -57,6 +58,7 @@ class LearnedPolicy:
         geom_noise: float = 0.0,
         euler_steps: int | None = None,
         device: str = "cpu",
+        geom_noise_by_episode: Sequence[float] | None = None,
     ) -> None:
         reason = torch_missing()
         if reason:
@@ -91,6 +93,17 @@ class LearnedPolicy:
         self.net.to(self.device)
         self.cfg = cfg
         self.geom_noise = float(geom_noise)
+        self.by_episode: tuple[float, ...] | None = None
+        if geom_noise_by_episode is not None:
+            values = list(geom_noise_by_episode) if isinstance(geom_noise_by_episode, list) else []
+            if not values or not all(
+                isinstance(v, int | float) and not isinstance(v, bool) and v >= 0 for v in values
+            ):
+                raise EvalHarnessError(
+                    f"plugin {self.variant!r}: geom_noise_by_episode must be a non-empty list of"
+                    f" numbers >= 0, got {geom_noise_by_episode!r}"
+                )
+            self.by_episode = tuple(float(v) for v in values)
         self.epoch = data.get("epoch")
         self._request: ActRequest | None = None
 
@@ -131,7 +144,7 @@ class LearnedPolicy:
             self.validate(req.ctx.adapter, (req.ctx.task,))
             visual.append(visual_tokens(req.obs))
             if self.cfg.variant != "baseline":
-                tokens, rmse = geometric_tokens(req.obs, self.geom_noise, req.ctx.noise)
+                tokens, rmse = geometric_tokens(req.obs, self.noise_std(req.ctx), req.ctx.noise)
                 req.state.setdefault("sq_err", []).append(rmse**2)
                 geometric.append(tokens)
             eps.append(req.ctx.noise.standard_normal((self.cfg.chunk, 4)))
@@ -159,12 +172,19 @@ class LearnedPolicy:
         pad = np.zeros((BLOCK - len(stacked), *stacked.shape[1:]), stacked.dtype)
         return torch.as_tensor(np.concatenate([stacked, pad]), dtype=dtype).to(self.device)
 
+    def noise_std(self, ctx: TrialContext) -> float:
+        """The trial's geometric noise: ``geom_noise``, or with ``geom_noise_by_episode`` the
+        value for its episode (cycling through the list): a dose that varies across scenes."""
+        if self.by_episode is None:
+            return self.geom_noise
+        return self.by_episode[ctx.episode % len(self.by_episode)]
+
     def end_trial(self, ctx: TrialContext, state: dict[str, Any]) -> dict[str, float]:
         if self.cfg.variant == "baseline":
             return {}
         sq = state.get("sq_err", [])
         rmse = float(np.sqrt(np.mean(sq))) if sq else 0.0
-        return {"geom_rmse": rmse, "geom_noise_std": self.geom_noise}
+        return {"geom_rmse": rmse, "geom_noise_std": self.noise_std(ctx)}
 
     def trial_metrics(self) -> dict[str, float]:
         assert self._request is not None

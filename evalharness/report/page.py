@@ -1,0 +1,332 @@
+"""`evalharness report`: one self-contained HTML page of a comparison (no network, no script:
+inline CSS, inline SVG, figures as data URIs).
+
+Sections: the runs' provenance; the study's results table (tasks as columns, a row per run, the
+best cell of each column green and the second yellow, each p in small type, with a legend); a
+forest plot of the per-task and pooled differences with their intervals; the stage table and the
+per-stage tests; sweep and variance figures when given; the error summaries; the command that
+replays each failed trial.
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+import shlex
+from collections.abc import Sequence
+from html import escape
+from pathlib import Path
+
+from evalharness import __version__
+from evalharness.compare import QUESTIONS, CompareReport, Comparison, TableResult
+from evalharness.record.reader import Run
+from evalharness.report.compare import (
+    STAGE_NOTE,
+    STAGE_TEST_NOTE,
+    _p,
+    _stage_table,
+    _stage_test_table,
+    _stage_test_title,
+)
+from evalharness.report.tables import pct
+
+FAILED_SHOWN = 25  # replay commands listed per run (then one --failures command)
+
+CSS = """
+body{font-family:system-ui,-apple-system,Segoe UI,Roboto,sans-serif;margin:2em auto;
+max-width:1200px;color:#222;line-height:1.4}
+h1{font-size:1.5em}h2{font-size:1.2em;margin-top:2em;border-bottom:1px solid #ddd}
+table{border-collapse:collapse;margin:.8em 0;font-size:.92em}
+td,th{border:1px solid #ccc;padding:3px 7px;text-align:right;vertical-align:top}
+td:first-child,th:first-child{text-align:left}
+th{background:#f4f4f4}
+td.best{background:#c8efc0;font-weight:600}td.second{background:#fbf1b3}
+small{color:#555}
+.legend span{display:inline-block;padding:0 .6em;margin-right:.6em;border:1px solid #ccc}
+.legend .best{background:#c8efc0}.legend .second{background:#fbf1b3}
+code{background:#f6f6f6;padding:0 .25em;font-size:.9em}
+pre{background:#f6f6f6;padding:.5em;overflow-x:auto;font-size:.85em}
+.note{color:#555;font-size:.9em}
+table.prov td,table.prov th{text-align:left}.nw{white-space:nowrap}
+"""
+
+
+def _table(
+    headers: Sequence[str], rows: Sequence[Sequence[str]], raw: bool = False, cls: str = ""
+) -> str:
+    head = "".join(f"<th>{escape(h)}</th>" for h in headers)
+    body = "".join(
+        "<tr>" + "".join(f"<td>{c if raw else escape(str(c))}</td>" for c in row) + "</tr>"
+        for row in rows
+    )
+    attr = f" class='{cls}'" if cls else ""
+    return f"<table{attr}><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
+
+
+def _provenance(runs: Sequence[Run]) -> str:
+    rows = []
+    for run in runs:
+        info = run.info
+        pol = info["policy"]
+        args = json.dumps(pol.get("args") or {}, sort_keys=True)
+        digest = pol.get("checkpoint_digest") or ""
+        suite = info["suite"]
+        versions = "<br>".join(
+            f"<span class='nw'>{escape(k)} {escape(str(v))}</span>"
+            for k, v in info.get("versions", {}).items()
+        )
+        rows.append(
+            [
+                escape(run.label),
+                f"<code>{escape(pol['spec'])}</code><br><small>{escape(args)}</small>",
+                escape(pol.get("checkpoint") or "-")
+                + (f"<br><small>{escape(digest[:23])}</small>" if digest else ""),
+                f"{escape(suite['name'])}<br><small>{escape(suite['manifest_digest'][:23])}"
+                f"</small>",
+                escape(str(info.get("seed"))),
+                f"<small>{versions}</small>",
+                f"<small><code>{escape(info.get('command') or '')}</code></small>",
+                f"{escape(info.get('started_at') or '')}<br><small>{escape(run.state())}</small>",
+            ]
+        )
+    headers = ["run", "policy", "checkpoint", "suite", "seed", "versions", "command", "started"]
+    return _table(headers, rows, raw=True, cls="prov")
+
+
+def _ranks(values: Sequence[float]) -> list[str]:
+    """'best' / 'second' / '' per value (the highest, the next distinct value)."""
+    distinct = sorted({v for v in values if v == v}, reverse=True)
+    marks = {}
+    if distinct:
+        marks[distinct[0]] = "best"
+    if len(distinct) > 1:
+        marks[distinct[1]] = "second"
+    return [marks.get(v, "") for v in values]
+
+
+def _results_table(report: CompareReport) -> str:
+    """The study's layout: tasks as columns, a row per run, p in small type."""
+    first = report.comparisons[0]
+    tasks = [t.task for t in first.tasks]
+    columns = [*tasks, "pooled"]
+
+    def row_of(c: Comparison) -> dict[str, TableResult]:
+        return {**{t.task: t for t in c.tasks}, "pooled": c.pooled}
+
+    tables = [row_of(c) for c in report.comparisons]
+    base_rates = [
+        tables[0][col].rate_base.estimate if col in tables[0] else float("nan") for col in columns
+    ]
+    rows: list[list[float]] = [base_rates]
+    for table in tables:
+        rows.append([table[c].rate_other.estimate if c in table else float("nan") for c in columns])
+    marks = [_ranks([r[j] for r in rows]) for j in range(len(columns))]
+    html = ["<table><thead><tr><th>run</th>"]
+    html += [f"<th>{escape(c)}</th>" for c in columns]
+    html.append("</tr></thead><tbody>")
+    labels = [report.baseline.label, *(c.run for c in report.comparisons)]
+    for i, (label, rates) in enumerate(zip(labels, rows, strict=True)):
+        html.append(f"<tr><td>{escape(label)}{' (baseline)' if i == 0 else ''}</td>")
+        for j, col in enumerate(columns):
+            mark = marks[j][i]
+            cls = f" class='{mark}'" if mark else ""
+            cell = pct(rates[j])
+            if i > 0 and col in tables[i - 1]:
+                t = tables[i - 1][col]
+                star = "*" if t.p_holm < report.alpha and col != "pooled" else ""
+                star = "*" if col == "pooled" and t.p_value < report.alpha else star
+                cell += f" <small>(p={escape(_p(t.p_value))}{star})</small>"
+            html.append(f"<td{cls}>{cell}</td>")
+        html.append("</tr>")
+    html.append("</tbody></table>")
+    question = QUESTIONS[report.inference]
+    test = first.pooled.p_method or first.pooled.mcnemar.method
+    html.append(
+        "<p class='legend'><span class='best'>best</span><span class='second'>second</span>"
+        f" success rate (%) per task and pooled; (p=...) the paired p against the baseline"
+        f" ({escape(test)} for the pooled row of the first comparison), answering"
+        f" {escape(question)}; * significant at alpha={report.alpha} (tasks: after Holm)."
+        "</p>"
+    )
+    return "".join(html)
+
+
+def _forest(report: CompareReport) -> str:
+    """Per-task and pooled differences (other - baseline, points) with their intervals."""
+    rows: list[tuple[str, float, float, float, bool]] = []
+    for c in report.comparisons:
+        for t in [*c.tasks, c.pooled]:
+            rows.append(
+                (f"{c.run}: {t.task}", t.diff.estimate, t.diff.low, t.diff.high, t is c.pooled)
+            )
+    width, left, right, top, step = 1000, 330, 190, 30, 22
+    height = top + step * len(rows) + 40
+    lo = min([-0.1, *(r[2] for r in rows if r[2] == r[2])])
+    hi = max([0.1, *(r[3] for r in rows if r[3] == r[3])])
+
+    def x(v: float) -> float:
+        return left + (v - lo) / (hi - lo) * (width - left - right)
+
+    parts = [
+        f"<svg xmlns='http://www.w3.org/2000/svg' width='{width}' height='{height}'"
+        f" viewBox='0 0 {width} {height}' role='img' aria-label='forest plot'>",
+        f"<line x1='{x(0):.1f}' y1='{top - 10}' x2='{x(0):.1f}' y2='{height - 30}'"
+        " stroke='#888' stroke-dasharray='4 3'/>",
+    ]
+    for i, (label, est, low, high, pooled) in enumerate(rows):
+        y = top + step * i
+        color = "#1f4e9c" if not pooled else "#000"
+        weight = " font-weight='bold'" if pooled else ""
+        parts.append(
+            f"<text x='{left - 8}' y='{y + 4}' text-anchor='end' font-size='12'{weight}>"
+            f"{escape(label)}</text>"
+        )
+        if low == low and high == high:
+            parts.append(
+                f"<line x1='{x(low):.1f}' y1='{y}' x2='{x(high):.1f}' y2='{y}' stroke='{color}'"
+                " stroke-width='2'/>"
+            )
+        if est == est:
+            parts.append(
+                f"<text x='{width - right + 12}' y='{y + 4}' font-size='11'{weight}>"
+                f"{100 * est:+.1f} [{100 * low:+.1f}, {100 * high:+.1f}]</text>"
+            )
+            size = 6 if pooled else 4
+            parts.append(
+                f"<rect x='{x(est) - size:.1f}' y='{y - size}' width='{2 * size}'"
+                f" height='{2 * size}' fill='{color}'/>"
+            )
+    axis_y = height - 24
+    parts.append(
+        f"<line x1='{left}' y1='{axis_y}' x2='{width - right}' y2='{axis_y}' stroke='#444'/>"
+    )
+    spacing = next(s for s in (0.05, 0.1, 0.2, 0.25, 0.5, 1.0) if (hi - lo) / s <= 8)
+    ticks = [k * spacing for k in range(int(lo // spacing), int(hi // spacing) + 2)]
+    for v in ticks:
+        if lo - 1e-9 <= v <= hi + 1e-9:
+            parts.append(
+                f"<line x1='{x(v):.1f}' y1='{axis_y}' x2='{x(v):.1f}' y2='{axis_y + 4}'"
+                " stroke='#444'/>"
+                f"<text x='{x(v):.1f}' y='{axis_y + 16}' font-size='11' text-anchor='middle'>"
+                f"{100 * v:+.0f}</text>"
+            )
+    parts.append("</svg>")
+    interval = "Tango score" if report.inference == "scenes" else "cluster-robust (CR1) t"
+    caption = (
+        f"<p class='note'>Difference in success rate, other - baseline (points), per task and"
+        f" pooled (bold), with {100 * (1 - report.alpha):g}% {interval} intervals.</p>"
+    )
+    return "".join(parts) + caption
+
+
+def _image(path: Path, alt: str) -> str:
+    data = base64.b64encode(path.read_bytes()).decode()
+    return (
+        f"<p><img alt='{escape(alt)}' src='data:image/png;base64,{data}'"
+        " style='max-width:100%'></p>"
+    )
+
+
+def _failed(run: Run) -> str:
+    from evalharness.runner import error_groups, format_error_groups
+
+    frame = run.trials
+    parts = []
+    lines = format_error_groups(error_groups(run.records))
+    if lines:
+        parts.append("<pre>" + escape("\n".join(lines)) + "</pre>")
+    if len(frame) == 0:
+        return "".join(parts)
+    failed = frame[(frame["status"] == "ok") & (~frame["success"].astype(bool))]["key"].tolist()
+    path = shlex.quote(str(run.path))
+    if failed:
+        commands = [
+            f"evalharness replay {path} --trial {shlex.quote(k)} -o"
+            f" {shlex.quote('replay-' + k.replace('/', '_') + '.mcap')}"
+            for k in failed[:FAILED_SHOWN]
+        ]
+        more = len(failed) - FAILED_SHOWN
+        if more > 0:
+            commands.append(
+                f"# ... and {more} more: evalharness replay {path} --failures -o failures.mcap"
+            )
+        parts.append(
+            f"<p>{len(failed)} failed trial(s); each replays bit for bit (steps, poses, cameras"
+            " for Foxglove):</p><pre>\n" + escape("\n".join(commands)) + "\n</pre>"
+        )
+    else:
+        parts.append("<p>no failed trial</p>")
+    return "".join(parts)
+
+
+def render_page(
+    report: CompareReport,
+    sweep_dirs: Sequence[Path] = (),
+    variance_dirs: Sequence[Path] = (),
+    command: str = "",
+) -> str:
+    runs = [report.baseline, *report.others]
+    parts = [
+        "<!doctype html><html lang='en'><head><meta charset='utf-8'>",
+        "<meta name='viewport' content='width=device-width, initial-scale=1'>",
+        f"<title>evalharness report: {escape(report.baseline.label)} vs"
+        f" {escape(', '.join(r.label for r in report.others))}</title>",
+        f"<style>{CSS}</style></head><body>",
+        f"<h1>{escape(report.baseline.label)} vs"
+        f" {escape(', '.join(r.label for r in report.others))}</h1>",
+        f"<p class='note'>evalharness {escape(__version__)}"
+        + (f"; <code>{escape(command)}</code>" if command else "")
+        + f". The p values answer: {escape(QUESTIONS[report.inference])}.</p>",
+        "<h2 id='runs'>Runs</h2>",
+        _provenance(runs),
+        "<h2 id='results'>Results</h2>",
+        _results_table(report),
+    ]
+    for c in report.comparisons:
+        pairing = c.pairing
+        parts.append(
+            f"<p class='note'>{escape(c.run)}: {len(pairing.frame)} paired trials; errors/timeouts"
+            f" {pairing.errors_base} baseline, {pairing.errors_other} other"
+            + (f" ({pairing.excluded} pairs excluded)" if pairing.excluded else " (failures)")
+            + (
+                f"; dropped {pairing.dropped_base} + {pairing.dropped_other} unpaired"
+                if pairing.dropped_base or pairing.dropped_other
+                else ""
+            )
+            + "</p>"
+        )
+    parts += ["<h2 id='forest'>Differences</h2>", _forest(report)]
+    if report.stages:
+        headers, body = _stage_table(report.stages)
+        parts += ["<h2 id='stages'>Stages</h2>", _table(headers, body)]
+        parts.append(f"<p class='note'>{escape(STAGE_NOTE[0].upper() + STAGE_NOTE[1:])}</p>")
+        for test in report.stage_tests:
+            headers, body = _stage_test_table(test)
+            parts += [f"<p><b>{escape(_stage_test_title(test))}</b></p>", _table(headers, body)]
+        if report.stage_tests:
+            parts.append(
+                f"<p class='note'>{escape(STAGE_TEST_NOTE[0].upper() + STAGE_TEST_NOTE[1:])}</p>"
+            )
+    figures = [(d, "sweep.png", "checkpoint sweep") for d in sweep_dirs]
+    figures += [(d, "variance.png", "variance study") for d in variance_dirs]
+    if figures:
+        parts.append("<h2 id='figures'>Studies</h2>")
+        for directory, name, what in figures:
+            parts.append(f"<p><b>{escape(what)}</b>: {escape(str(directory))}</p>")
+            parts.append(_image(directory / name, what))
+    parts.append("<h2 id='failures'>Errors and failed trials</h2>")
+    for run in runs:
+        parts.append(f"<h3>{escape(run.label)}</h3>{_failed(run)}")
+    parts.append("</body></html>\n")
+    return "\n".join(parts)
+
+
+def check_figures(sweep_dirs: Sequence[Path], variance_dirs: Sequence[Path]) -> None:
+    from evalharness.errors import EvalHarnessError
+
+    for directory, name in [
+        *((d, "sweep.png") for d in sweep_dirs),
+        *((d, "variance.png") for d in variance_dirs),
+    ]:
+        if not (directory / name).is_file():
+            raise EvalHarnessError(f"{directory} has no {name} (made by `evalharness {name[:-4]}`)")

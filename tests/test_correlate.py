@@ -1,0 +1,112 @@
+"""`evalharness correlate`: a recorded per-trial metric against success, per episode, on a real
+run of the reference policy whose geometric noise varies across episodes; checked against scipy
+on the same per-episode table built here, and the interval's coverage by seeded simulation."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+from conftest import run_cli
+from scipy import stats
+
+from evalharness.record.reader import read_run
+
+SCENARIO = """
+name = "corr"
+adapter = "metaworld"
+seed = 11
+episodes = 12
+trials = 2
+horizon = 60
+[[tasks]]
+name = "reach-v3"
+"""
+
+
+@pytest.fixture(scope="module")
+def noisy_run(tiny_checkpoints, tmp_path_factory):
+    ckpts, _ = tiny_checkpoints
+    tmp = tmp_path_factory.mktemp("corr")
+    suite = tmp / "corr.toml"
+    suite.write_text(SCENARIO)
+    out = tmp / "noisy.mcap"
+    proc = run_cli(
+        "run",
+        "--policy",
+        "plugin:early_fusion",
+        "--checkpoint",
+        str(ckpts / "early_fusion" / "epoch_2.pt"),
+        "--policy-arg",
+        "geom_noise_by_episode=[0.0, 0.01, 0.03, 0.1, 0.3, 1.0]",
+        "--suite",
+        str(suite),
+        "-o",
+        str(out),
+        "--quiet",
+    )
+    assert proc.returncode == 0, proc.stderr
+    return out
+
+
+def test_spearman_and_kendall_match_scipy_on_the_episode_table(noisy_run, tmp_path):
+    trials = read_run(noisy_run).trials
+    # the dose really varies by episode: the recorded noise std follows the list
+    doses = trials.groupby("episode")["metric.geom_noise_std"].first()
+    assert list(doses) == [0.0, 0.01, 0.03, 0.1, 0.3, 1.0] * 2
+    table = trials.groupby(["task", "episode"]).agg(
+        rmse=("metric.geom_rmse", "mean"), success=("success", "mean")
+    )
+    rho, p_rho = stats.spearmanr(table["rmse"], table["success"])
+    tau, p_tau = stats.kendalltau(table["rmse"], table["success"])
+    plot = tmp_path / "corr.png"
+    proc = run_cli(
+        "correlate", str(noisy_run), "--metric", "geom_rmse", "--json", "--plot", str(plot)
+    )
+    assert proc.returncode == 0, proc.stderr
+    got = json.loads(proc.stdout)
+    assert got["n"] == 12 and got["by"] == "episode"
+    spearman, kendall = got["coefficients"]
+    assert spearman["value"] == pytest.approx(rho, abs=1e-12)
+    assert spearman["p_value"] == pytest.approx(p_rho, rel=1e-9)
+    assert kendall["value"] == pytest.approx(tau, abs=1e-12)
+    assert kendall["p_value"] == pytest.approx(p_tau, rel=1e-9)
+    # Fisher z with Bonett & Wright's standard error, from their paper's formula
+    se = math.sqrt((1 + rho**2 / 2) / (12 - 3))
+    z = math.atanh(rho)
+    assert spearman["low"] == pytest.approx(math.tanh(z - 1.959963984540054 * se), abs=1e-9)
+    assert spearman["high"] == pytest.approx(math.tanh(z + 1.959963984540054 * se), abs=1e-9)
+    assert plot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    text = run_cli("correlate", str(noisy_run), "--metric", "geom_rmse", "--by", "trial").stdout
+    assert "per trial: n = 24" in text and "spearman" in text
+
+
+def test_the_interval_covers_as_it_says():
+    """Seeded simulation: bivariate normal with rho = 0.5 (Spearman's population value
+    6/pi asin(rho/2)), n = 40 as in the study's Fig. 7a; the 95 % interval covers ~95 %."""
+    from evalharness.analysis.correlate import _fisher_interval
+
+    rng = np.random.default_rng(2026)
+    n, r, sims = 40, 0.5, 2000
+    truth = 6 / math.pi * math.asin(r / 2)
+    cover = 0
+    for _ in range(sims):
+        x = rng.standard_normal(n)
+        y = r * x + math.sqrt(1 - r * r) * rng.standard_normal(n)
+        rho = stats.spearmanr(x, y)[0]
+        low, high = _fisher_interval(rho, math.sqrt((1 + rho**2 / 2) / (n - 3)), 0.95)
+        cover += low <= truth <= high
+    assert 0.93 <= cover / sims <= 0.97, cover / sims
+
+
+def test_correlate_refuses_what_it_cannot_compute(noisy_run, tmp_path):
+    cases = [
+        (["--metric", "nope"], "no metric 'nope' recorded (its metrics: geom_noise_std, geom_rmse"),
+        (["--metric", "geom_rmse", "--plot", str(tmp_path / "x.jpg")], "--plot must end in"),
+        (["--metric", "geom_rmse", "--confidence", "1.5"], "--confidence must be in"),
+    ]
+    for args, message in cases:
+        proc = run_cli("correlate", str(noisy_run), *args)
+        assert proc.returncode == 2 and message in proc.stderr, (args, proc.stderr)

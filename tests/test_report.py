@@ -1,0 +1,161 @@
+"""`evalharness report`: a self-contained HTML page of a real comparison, rendered by headless
+Chromium (Debian's `chromium`, which the README's test command installs): the DOM holds what the
+page promises, the page logs no console error, and a replay command it lists reproduces its
+trial."""
+
+from __future__ import annotations
+
+import re
+import shutil
+import subprocess
+from html.parser import HTMLParser
+from pathlib import Path
+
+import pytest
+from conftest import run_cli
+
+from evalharness.record.reader import read_run
+
+
+def chromium() -> str:
+    path = shutil.which("chromium") or shutil.which("chromium-browser")
+    assert path, "headless Chromium is part of the test setup (README): apt-get install chromium"
+    return path
+
+
+def render(page: Path, *extra: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [
+            chromium(),
+            "--headless",
+            "--no-sandbox",
+            "--disable-gpu",
+            "--enable-logging=stderr",
+            "--v=0",
+            *extra,
+            page.resolve().as_uri(),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+
+
+class _Dom(HTMLParser):
+    def __init__(self) -> None:
+        super().__init__()
+        self.tags: list[tuple[str, dict[str, str | None]]] = []
+        self.text: list[str] = []
+
+    def handle_starttag(self, tag, attrs):
+        self.tags.append((tag, dict(attrs)))
+
+    def handle_data(self, data):
+        self.text.append(data)
+
+
+@pytest.fixture(scope="module")
+def page(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("report")
+    runs = []
+    for noise in ("0", "1.0"):
+        out = tmp / f"oracle-{noise}.mcap"
+        proc = run_cli(
+            "run",
+            "--policy",
+            "plugin:oracle",
+            "--policy-arg",
+            f"noise_std={noise}",
+            "--suite",
+            "smoke",
+            "-o",
+            str(out),
+            "--quiet",
+        )
+        assert proc.returncode == 0, proc.stderr
+        runs.append(out)
+    html = tmp / "report.html"
+    proc = run_cli("report", str(runs[0]), str(runs[1]), "-o", str(html))
+    assert proc.returncode == 0, proc.stderr
+    return html, runs
+
+
+def test_the_page_renders_without_console_errors_and_holds_every_section(page):
+    html, runs = page
+    proc = render(html, "--dump-dom")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    console = [line for line in proc.stderr.splitlines() if ":CONSOLE" in line]
+    assert console == []
+    dom = _Dom()
+    dom.feed(proc.stdout)
+    ids = {a.get("id") for _, a in dom.tags}
+    assert {"runs", "results", "forest", "stages", "failures"} <= ids
+    text = " ".join(dom.text)
+    frame = read_run(runs[1]).trials
+    tasks = read_run(runs[1]).info["suite"]["tasks"]  # in the scenario's order
+    # provenance: each run's policy and arguments, suite, manifest, seed, versions, command
+    for run in runs:
+        info = read_run(run).info
+        assert info["suite"]["manifest_digest"][:23] in text
+        assert info["versions"]["mujoco"] in text
+    assert "plugin:oracle" in text and '"noise_std": 1.0' in text
+    # the results table: tasks as columns, best green / second yellow, p in small type, legend
+    classes = [a.get("class") for t, a in dom.tags if t == "td"]
+    assert "best" in classes
+    headers = re.findall(r"<th>([^<]*)</th>", proc.stdout)
+    assert headers[headers.index("run", 1) + 1 : headers.index("run", 1) + 2 + len(tasks)] == [
+        *tasks,
+        "pooled",
+    ]
+    assert "(p=" in text and "best" in text and "second" in text
+    # the forest plot: one marker per task and the pooled row
+    assert sum(1 for t, _ in dom.tags if t == "rect") == len(tasks) + 1
+    # every failed trial of the noisy run has its replay command
+    failed = frame[(frame["status"] == "ok") & ~frame["success"].astype(bool)]["key"]
+    assert len(failed) > 0
+    for key in failed:
+        assert f"--trial {key}" in text
+    # self-contained: nothing loaded from anywhere
+    assert not re.search(r"(src|href)=['\"]?(https?:|//)", html.read_text())
+    assert "<script" not in html.read_text()
+
+
+def test_a_listed_replay_command_reproduces_its_trial(page, tmp_path):
+    html, _ = page
+    from html import unescape
+
+    command = next(
+        unescape(line)
+        for line in html.read_text().splitlines()
+        if line.startswith("evalharness replay ")
+    )
+    args = command.split()[1:]
+    out = tmp_path / "r.mcap"
+    args[args.index("-o") + 1] = str(out)
+    proc = run_cli(*args)
+    assert proc.returncode == 0, proc.stderr  # 0 = the replayed outcome equals the recorded one
+    assert out.exists()
+
+
+def test_the_page_renders_to_a_screenshot(page, tmp_path):
+    html, _ = page
+    shot = tmp_path / "shot.png"
+    proc = render(html, f"--screenshot={shot}", "--window-size=1280,1600", "--hide-scrollbars")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert shot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and shot.stat().st_size > 20_000
+
+
+def test_report_refuses_bad_output_and_missing_figures(page, tmp_path):
+    _, runs = page
+    proc = run_cli("report", str(runs[0]), str(runs[1]), "-o", str(tmp_path / "r.pdf"))
+    assert proc.returncode == 2 and "-o must be an .html file" in proc.stderr
+    proc = run_cli(
+        "report",
+        str(runs[0]),
+        str(runs[1]),
+        "-o",
+        str(tmp_path / "r.html"),
+        "--sweep",
+        str(tmp_path),
+    )
+    assert proc.returncode == 2 and "has no sweep.png" in proc.stderr
