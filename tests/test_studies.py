@@ -1,6 +1,7 @@
 """Checkpoint sweeps and variance studies."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -110,3 +111,55 @@ def test_variance_row_statistics():
     row = VarianceRow(10, 40, (0.5, 0.6, 0.4))
     assert row.mean == pytest.approx(0.5) and row.std == pytest.approx(0.1)
     assert row.binomial_std == pytest.approx(np.sqrt(0.25 / 40))
+
+
+def _sweep_result(tasks, epochs=(1, 2, 3)):
+    from evalharness.analysis.summary import summarize
+    from evalharness.sweep import SweepPoint, SweepResult
+
+    def point(epoch, shift):
+        outcomes = [
+            (task, "ok", (i + shift + j) % 3 == 0) for j, task in enumerate(tasks) for i in range(6)
+        ]
+        return SweepPoint(
+            epoch, f"ckpts/p/epoch_{epoch}.pt", Path("x.mcap"), tuple(summarize(outcomes, tasks))
+        )
+
+    points = tuple(point(e, k) for k, e in enumerate(epochs))
+    return SweepResult(
+        points, epochs[-1], {t: epochs[-1] for t in tasks}, point(epochs[-1], 7), 1042
+    )
+
+
+def test_sweep_figure_integer_ticks_title_confirmation_interval_and_small_multiples():
+    from evalharness.report.studies import sweep_figure
+
+    fig = sweep_figure(_sweep_result(["reach-v3", "push-v3"], epochs=(1, 2, 5)), "plugin:p")
+    (ax,) = fig.axes
+    assert [t.get_text() for t in ax.get_xticklabels()] == ["1", "2", "5"]  # no 1.5
+    title = fig._suptitle.get_text()
+    assert "N = 12 trials per checkpoint" in title and "ckpts/p/epoch_5.pt" in title
+    assert "plugin:p" in title and "confirmation on seed 1042" in title
+    assert ax.containers, "the confirmation has an error bar"
+    legend = ax.get_legend()
+    assert legend is not None and legend.get_bbox_to_anchor().x0 > ax.bbox.x1 - 1  # outside
+    many = sweep_figure(_sweep_result([f"task-{i}" for i in range(10)]))
+    titled = [a.get_title() for a in many.axes if a.get_title()]
+    assert len(titled) == 11 and titled[-1] == "pooled"  # a panel per task and the pooled one
+
+
+def test_variance_figure_starts_at_zero_with_error_bars_even_when_all_zero():
+    from evalharness.report.studies import variance_figure
+    from evalharness.variance import VarianceRow
+
+    rows = [VarianceRow(n, 40 * n, (0.0, 0.0, 0.0), ((0, 2 * n),) * 20) for n in (1, 2, 4)]
+    fig = variance_figure(rows, "plugin:p @ ckpt.pt")
+    (ax,) = fig.axes
+    low, high = ax.get_ylim()
+    assert low == 0 and high > 0
+    assert all(t >= 0 for t in ax.get_yticks() if low <= t <= high)  # no negative std ticks
+    assert "plugin:p @ ckpt.pt" in ax.get_title() and "3 repeats" in ax.get_title()
+    assert [t.get_text() for t in ax.get_xticklabels()] == ["1", "2", "4"]
+    rows = [VarianceRow(n, 40 * n, (0.50, 0.60, 0.40), ((10, 20),) * 20) for n in (1, 2)]
+    (ax,) = variance_figure(rows).axes
+    assert ax.get_ylim()[0] == 0 and ax.containers  # a spread from 0, with its interval

@@ -355,7 +355,26 @@ def render_latex(report: CompareReport) -> str:
     ]
     conf = f"{100 * (1 - report.alpha):g}"
     how = "Wilson" if report.inference == "scenes" else "cluster-robust t"
+    pooled = report.comparisons[0].pooled if report.comparisons else None
+    test = {
+        "exact": "exact McNemar",
+        "yates": "McNemar with Yates' correction",
+        "midp": "mid-p McNemar",
+        "chi2": "McNemar chi-square",
+        "none": "McNemar (no discordant pair: p = 1)",
+    }
+    if report.inference == "scenes":
+        tested = (
+            "two-sided paired McNemar tests (exact below the discordant-pair threshold, Yates"
+            " above; the pooled row here: "
+            + test.get(pooled.mcnemar.method if pooled else "", "McNemar")
+            + ")"
+        )
+    else:
+        tested = "two-sided cluster sign-flip tests over scenes"
     lines = [
+        "% needs \\usepackage{booktabs} and \\usepackage[table]{xcolor} with"
+        " \\definecolor{best}{HTML}{C8EFC0} \\definecolor{second}{HTML}{FBF1B3}",
         r"\begin{table}",
         r"\centering",
         r"\begin{tabular}{l" + "c" * len(tasks) + "}",
@@ -369,9 +388,9 @@ def render_latex(report: CompareReport) -> str:
             column = sorted({round(r[j], 10) for r in rates}, reverse=True)
             value = f"{100 * rates[i][j]:.1f}"
             if round(rates[i][j], 10) == column[0]:
-                value = rf"\textbf{{{value}}}"
+                value = rf"\cellcolor{{best}}\textbf{{{value}}}"
             elif len(column) > 1 and round(rates[i][j], 10) == column[1]:
-                value = rf"\underline{{{value}}}"
+                value = rf"\cellcolor{{second}}\underline{{{value}}}"
             ci = t.rate_base if i == 0 else t.rate_other
             value += rf" {{\scriptsize [{100 * ci.low:.1f}, {100 * ci.high:.1f}]}}"
             if i > 0:
@@ -379,14 +398,23 @@ def render_latex(report: CompareReport) -> str:
                 value += rf" {{\scriptsize ($p$={_primary(t, report.alpha)}{holm})}}"
             cells.append(value)
         lines.append(_latex_escape(run.label) + " & " + " & ".join(cells) + r" \\")
+    esc = _latex_escape
     caption = (
-        f"Success rate (%) with {conf}% {how} intervals. $p$ against"
-        f" {_latex_escape(report.baseline.label)} answers {QUESTIONS[report.inference]}"
+        esc(
+            f"Success rate (%) with {conf}% {how} intervals; best per column in bold on green,"
+            " second underlined on yellow. "
+        )
+        + "$p$: "
+        + esc(f"{tested} against {report.baseline.label}, Holm-adjusted across tasks (")
+        + "$p_{Holm}$"
+        + esc("; the pooled row keeps its own ")
+        + "$p$"
+        + esc(f"); they answer {QUESTIONS[report.inference]}")
     )
     lines += [
         r"\bottomrule",
         r"\end{tabular}",
-        rf"\caption{{{_latex_escape(caption)}}}",
+        rf"\caption{{{caption}}}",
         r"\end{table}",
         "",
     ]
