@@ -159,3 +159,13 @@ def test_report_refuses_bad_output_and_missing_figures(page, tmp_path):
         str(tmp_path),
     )
     assert proc.returncode == 2 and "has no sweep.png" in proc.stderr
+
+
+def test_compare_html_has_the_legend_provenance_and_highlighting(page):
+    _, runs = page
+    proc = run_cli("compare", str(runs[0]), str(runs[1]), "--format", "html")
+    assert proc.returncode == 0, proc.stderr
+    html = proc.stdout
+    assert "<table class='prov'>" in html and "class='best'" in html
+    assert "a: both succeed, b: only baseline, c: only other, d: both fail" in html
+    assert "p_obu Obuchowski" in html  # the clustered p is explained

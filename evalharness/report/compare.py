@@ -291,15 +291,21 @@ def _html_table(headers: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
 
 
 def render_html(report: CompareReport) -> str:
-    """A standalone HTML page with the same tables as the Markdown report."""
+    """A standalone HTML page with the same tables as the Markdown report, plus the runs'
+    provenance and the highlighted results table of `evalharness report`."""
     from html import escape
+
+    from evalharness.report.page import CSS, _provenance, _results_table
 
     parts = [
         "<!doctype html><html><head><meta charset='utf-8'><title>evalharness compare"
         "</title><style>body{font-family:sans-serif}table{border-collapse:collapse;"
         "margin:1em 0}td,th{border:1px solid #ccc;padding:2px 6px;text-align:right}"
         "td:first-child,th:first-child{text-align:left}</style></head><body>",
+        f"<style>{CSS}</style>",
         f"<p><b>Baseline:</b> {escape(_describe_run(report.baseline))}</p>",
+        _provenance([report.baseline, *report.others]),
+        _results_table(report) if report.comparisons else "",
     ]
     for run, c in zip(report.others, report.comparisons, strict=True):
         parts.append(
