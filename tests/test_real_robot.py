@@ -129,6 +129,10 @@ def test_an_operator_session_with_undo_invalid_and_resume_after_kill(tmp_path):
 
     number, policy2, key2 = next_trial(child)
     assert number == 2 and key2 == key1 and policy2 != policy1  # the block's other policy
+    child.send("p")  # a break: nothing is recorded while paused
+    child.expect("paused: press any key to resume")
+    child.send(" ")
+    child.expect(f"resumed: RUN POLICY {policy2} on trial {key2}")
     child.send("1")
     child.expect("recorded: .*approach; failure")
     number, policy3, key3 = next_trial(child)
@@ -185,6 +189,10 @@ def test_an_operator_session_with_undo_invalid_and_resume_after_kill(tmp_path):
         assert manual["robot"] == "arm-1" and len(manual["schedule"]) == 2
     notes = read_run(out / f"{policy2}.mcap").info["manual"]["notes"]
     assert notes == {key2: "gripper slipped"}
+    events = [
+        json.loads(line)["event"] for line in (out / "session.jsonl").read_text().splitlines()
+    ]
+    assert events.count("session") == 2 and "pause" in events and "resume" in events
     proc = run_cli(
         "compare",
         str(out / "a.mcap"),
