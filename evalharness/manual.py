@@ -72,10 +72,11 @@ def stages_of(scenario: Scenario) -> tuple[str, ...]:
         or not stages
         or not all(isinstance(s, str) and _NAME.match(s) for s in stages)
         or len(set(stages)) != len(stages)
+        or len(stages) > 9
     ):
         raise EvalHarnessError(
-            f"{scenario.source_name}: options.stages must be a list of distinct names, got"
-            f" {stages!r}"
+            f"{scenario.source_name}: options.stages must be a list of 1 to 9 distinct names"
+            f" (one key each), got {stages!r}"
         )
     return tuple(stages)
 
@@ -198,16 +199,26 @@ class Journal:
     def __init__(self, path: Path) -> None:
         self.path = path
         self.events: list[dict[str, Any]] = []
-        if path.exists():
-            for number, line in enumerate(path.read_text().splitlines(), 1):
-                if not line.strip():
-                    continue
-                try:
-                    self.events.append(json.loads(line))
-                except json.JSONDecodeError:
-                    if number == len(path.read_text().splitlines()):
-                        break  # a line torn by a kill while it was written: never acknowledged
-                    raise EvalHarnessError(f"{path}:{number}: not a journal line") from None
+        if not path.exists():
+            return
+        data = path.read_bytes()
+        if data and not data.endswith(b"\n"):
+            # a line torn by a kill while it was written (never acknowledged): cut it off, so
+            # that the next event starts on a line of its own
+            data = data[: data.rfind(b"\n") + 1]
+            with open(path, "r+b") as fh:
+                fh.truncate(len(data))
+                os.fsync(fh.fileno())
+        for number, line in enumerate(data.decode("utf-8", "replace").splitlines(), 1):
+            if not line.strip():
+                continue
+            try:
+                event = json.loads(line)
+            except json.JSONDecodeError:
+                event = None
+            if not isinstance(event, dict) or not isinstance(event.get("event"), str):
+                raise EvalHarnessError(f"{path}:{number}: not a journal line")
+            self.events.append(event)
 
     def append(self, event: Mapping[str, Any]) -> None:
         line = json.dumps(dict(event), sort_keys=True)
@@ -235,6 +246,24 @@ class Journal:
             latest.pop((entry["key"], entry["policy"]), None)
             latest[(entry["key"], entry["policy"])] = entry
         return list(latest.values())
+
+    def pending_reruns(self) -> set[tuple[str, str]]:
+        """(key, policy) of the invalid trials the operator chose to run again and whose
+        re-run is not recorded yet (also after an undo of the re-run, or a kill)."""
+        latest: dict[tuple[str, str], int] = {}  # the event index of each slot's latest entry
+        stack: list[int] = []
+        reruns: dict[tuple[str, str], int] = {}
+        for index, event in enumerate(self.events):
+            if event["event"] == "outcome":
+                stack.append(index)
+            elif event["event"] == "undo" and stack:
+                stack.pop()
+            elif event["event"] == "rerun":
+                reruns[(event["key"], event["policy"])] = index
+        for index in stack:
+            event = self.events[index]
+            latest[(event["key"], event["policy"])] = index
+        return {slot for slot, at in reruns.items() if at > latest.get(slot, -1)}
 
     def sessions(self) -> list[dict[str, Any]]:
         return [e for e in self.events if e["event"] == "session"]
@@ -346,6 +375,13 @@ def write_runs(
             for outcome in outcomes:
                 if outcome["policy"] == policy:
                     writer.write(trial_record(by_key[outcome["key"]], outcome, stages))
+        with open(tmp, "rb") as fh:  # durable before it replaces the previous version
+            os.fsync(fh.fileno())
         os.replace(tmp, path)
+        directory = os.open(out_dir, os.O_RDONLY)
+        try:
+            os.fsync(directory)
+        finally:
+            os.close(directory)
         paths[policy] = path
     return paths

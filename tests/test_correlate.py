@@ -83,22 +83,26 @@ def test_spearman_and_kendall_match_scipy_on_the_episode_table(noisy_run, tmp_pa
     assert "per trial: n = 24" in text and "spearman" in text
 
 
-def test_the_interval_covers_as_it_says():
-    """Seeded simulation: bivariate normal with rho = 0.5 (Spearman's population value
-    6/pi asin(rho/2)), n = 40 as in the study's Fig. 7a; the 95 % interval covers ~95 %."""
+def test_the_intervals_cover_as_they_say():
+    """Seeded simulation: bivariate normal with correlation 0.5, n = 40 as in the study's Fig.
+    7a; the population values are 6/pi asin(r/2) (Spearman) and 2/pi asin(r) (Kendall); each
+    95 % interval covers ~95 % (continuous data: what the two standard errors assume)."""
     from evalharness.analysis.correlate import _fisher_interval
 
     rng = np.random.default_rng(2026)
     n, r, sims = 40, 0.5, 2000
-    truth = 6 / math.pi * math.asin(r / 2)
-    cover = 0
+    truth = {"rho": 6 / math.pi * math.asin(r / 2), "tau": 2 / math.pi * math.asin(r)}
+    cover = {"rho": 0, "tau": 0}
     for _ in range(sims):
         x = rng.standard_normal(n)
         y = r * x + math.sqrt(1 - r * r) * rng.standard_normal(n)
-        rho = stats.spearmanr(x, y)[0]
+        rho, tau = stats.spearmanr(x, y)[0], stats.kendalltau(x, y)[0]
         low, high = _fisher_interval(rho, math.sqrt((1 + rho**2 / 2) / (n - 3)), 0.95)
-        cover += low <= truth <= high
-    assert 0.93 <= cover / sims <= 0.97, cover / sims
+        cover["rho"] += low <= truth["rho"] <= high
+        low, high = _fisher_interval(tau, math.sqrt(0.437 / (n - 4)), 0.95)
+        cover["tau"] += low <= truth["tau"] <= high
+    for name, hits in cover.items():
+        assert 0.93 <= hits / sims <= 0.97, (name, hits / sims)
 
 
 def test_correlate_refuses_what_it_cannot_compute(noisy_run, tmp_path):

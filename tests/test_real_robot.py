@@ -347,3 +347,61 @@ def test_what_record_cannot_do_is_refused(tmp_path):
         assert proc.returncode == 2, (args, proc.stderr)
         assert message in proc.stderr and "Traceback" not in proc.stderr, proc.stderr
     assert not (tmp_path / "o").exists()
+
+
+def test_the_journal_survives_a_torn_line_and_remembers_a_promised_rerun(tmp_path):
+    from evalharness.manual import Journal
+
+    path = tmp_path / "session.jsonl"
+    journal = Journal(path)
+    key = "bench/cup/0/0"
+    journal.append({"event": "session", "policies": ["a", "b"]})
+    invalid = {
+        "event": "outcome",
+        "key": key,
+        "policy": "a",
+        "status": "error",
+        "stages": [],
+        "success": False,
+        "error": "invalid trial (robot fault)",
+    }
+    journal.append(invalid)
+    journal.append({"event": "rerun", "key": key, "policy": "a"})
+    with open(path, "a") as fh:
+        fh.write('{"event": "outcome", "key": "ben')  # killed while writing: never acknowledged
+    journal = Journal(path)
+    assert [e["event"] for e in journal.events] == ["session", "outcome", "rerun"]
+    assert journal.pending_reruns() == {(key, "a")}  # killed before the re-run: still to do
+    journal.append({**invalid, "status": "ok", "error": None, "stages": ["approach"]})
+    assert journal.pending_reruns() == set()
+    journal.append({"event": "undo"})  # the re-run's entry was wrong: it is to do again
+    assert journal.pending_reruns() == {(key, "a")}
+    assert [e["event"] for e in Journal(path).events][-2:] == ["outcome", "undo"]  # no torn bytes
+
+
+def test_import_reads_spreadsheet_csv_and_refuses_short_rows(tmp_path):
+    outcomes = tmp_path / "g1.csv"
+    g1_csv(outcomes)
+    rows = outcomes.read_text().splitlines()
+    rows[0] = ", ".join(rows[0].split(","))  # spaces after the commas of the header
+    outcomes.write_text("\ufeff" + "\r\n".join([*rows[:3], "", *rows[3:]]) + "\r\n")  # BOM, CRLF
+    out = tmp_path / "g1"
+    proc = run_cli("record", "import", str(outcomes), "--suite", str(G1), "--out-dir", str(out))
+    assert proc.returncode == 0, proc.stderr
+    page = tmp_path / "g1.html"
+    proc = run_cli(
+        "report", str(out / "gr00t.mcap"), str(out / "early_fusion.mcap"), "-o", str(page)
+    )
+    assert proc.returncode == 0 and "does not support real-robot trials" in page.read_text()
+    for bad, message in (
+        ("gr00t,bottle,0", ":2: 8 columns expected"),
+        ("gr00t,bottle,0,0,,,ok,", ":2: success must be"),
+    ):
+        rows = outcomes.read_text(encoding="utf-8-sig").splitlines()
+        rows[1] = bad
+        outcomes.write_text("\n".join(rows) + "\n")
+        proc = run_cli(
+            "record", "import", str(outcomes), "--suite", str(G1), "--out-dir", str(tmp_path / "x")
+        )
+        assert proc.returncode == 2 and message in proc.stderr, proc.stderr
+        assert "Traceback" not in proc.stderr and not (tmp_path / "x").exists()

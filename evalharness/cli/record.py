@@ -4,6 +4,7 @@ from a CSV file (see evalharness.manual)."""
 from __future__ import annotations
 
 import csv
+import io
 import shlex
 import sys
 import time
@@ -106,10 +107,15 @@ def _check_same_recording(journal: Any, scenario: Any, names: tuple[str, ...], o
     if not sessions:
         return
     first = sessions[0]
-    if first["manifest_digest"] != scenario.manifest_digest or first["policies"] != list(names):
+    if first["manifest_digest"] != scenario.manifest_digest:
         raise EvalHarnessError(
-            f"{out} holds a recording of another scenario or other policies"
-            f" ({','.join(first['policies'])}); use another --out-dir"
+            f"{out} holds a recording of another scenario (or other overrides); use another"
+            " --out-dir"
+        )
+    if first["policies"] != list(names):
+        raise EvalHarnessError(
+            f"{out} was recorded with --policies {','.join(first['policies'])} (in that order:"
+            " the schedule depends on it); resume with the same list, or use another --out-dir"
         )
 
 
@@ -133,7 +139,9 @@ class Session:
         self.shown_scene: tuple[str, int] | None = None
 
     def _done(self) -> set[tuple[str, str]]:
-        return {(o["key"], o["policy"]) for o in self.journal.outcomes()}
+        """The slots recorded, less the invalid ones the operator chose to run again."""
+        done = {(o["key"], o["policy"]) for o in self.journal.outcomes()}
+        return done - self.journal.pending_reruns()
 
     def _save(self, event: dict[str, Any]) -> None:
         from evalharness.manual import write_runs
@@ -158,7 +166,7 @@ class Session:
             slot = todo[0]
             try:
                 stop = self._one(slot, total - len(todo) + 1, total)
-            except KeyboardInterrupt:
+            except (KeyboardInterrupt, click.Abort):  # Ctrl-C at a key or in a text prompt
                 self.journal.append({"event": "stop", "at": now()})
                 click.echo(f"\ninterrupted: {len(done)} of {total} recorded; {self._resume()}")
                 raise SystemExit(130) from None
@@ -248,8 +256,7 @@ class Session:
                 click.echo("  run this trial again now (same setup)? y/n")
                 if self._yes_no():
                     self.journal.append({"event": "rerun", "key": slot.key, "policy": slot.policy})
-                    return self._one(slot, number, total)
-                return False
+                return False  # the loop comes back to it now when it is to be run again
             if key == "n":
                 note = click.prompt("  note", default="", show_default=False).strip()
                 click.echo("  (note kept for this trial) outcome key?")
@@ -343,10 +350,12 @@ def read_outcomes(path: Path, scenario: Any, policies: tuple[str, ...]) -> list[
     planned = {key_string(t.key): t for t in scenario.trials()}
     tasks = set(scenario.task_names)
     try:
-        text = path.read_text(encoding="utf-8")
+        text = path.read_text(encoding="utf-8-sig")  # a spreadsheet's UTF-8 CSV starts with a BOM
     except (OSError, UnicodeDecodeError) as exc:
         raise EvalHarnessError(f"cannot read {path}: {exc}") from None
-    reader = csv.DictReader(text.splitlines())
+    reader = csv.DictReader(io.StringIO(text, newline=""))
+    if reader.fieldnames is not None:
+        reader.fieldnames = [name.strip() for name in reader.fieldnames]
     missing_columns = [c for c in CSV_COLUMNS if c not in (reader.fieldnames or [])]
     if missing_columns:
         raise EvalHarnessError(
@@ -355,8 +364,15 @@ def read_outcomes(path: Path, scenario: Any, policies: tuple[str, ...]) -> list[
         )
     seen: dict[tuple[str, str], int] = {}
     out = []
-    for number, row in enumerate(reader, 2):
+    for row in reader:
+        number = reader.line_num
         where = f"{path}:{number}"
+        if None in row or None in row.values():
+            raise EvalHarnessError(
+                f"{where}: {len(CSV_COLUMNS)} columns expected ({', '.join(CSV_COLUMNS)})"
+            )
+        if not any(str(v).strip() for v in row.values()):
+            continue  # a blank line
         policy, task = row["policy"].strip(), row["task"].strip()
         if policy not in policies:
             raise EvalHarnessError(
@@ -393,7 +409,7 @@ def read_outcomes(path: Path, scenario: Any, policies: tuple[str, ...]) -> list[
             continue
         if status != "ok":
             raise EvalHarnessError(f"{where}: status must be ok or invalid, got {status!r}")
-        success = _truthy(row["success"])
+        success = _truthy(row["success"]) if row["success"].strip() else None
         if success is None:
             raise EvalHarnessError(f"{where}: success must be 1/0, true/false or yes/no")
         reached = [s.strip() for s in row["stages"].split(";") if s.strip()]

@@ -53,6 +53,12 @@ class RuntimeProcess:
         self.sentinel = -1
 
     def start(self) -> None:
+        from evalharness.errors import EvalHarnessError
+
+        if not hasattr(os, "pidfd_open"):
+            raise EvalHarnessError(
+                f"the {self.runtime.spec.name} runtime's workers need Linux (os.pidfd_open)"
+            )
         fd = self.conn.fileno()
         package = str(Path(evalharness.__file__).resolve().parent)
         self.popen = subprocess.Popen(
@@ -62,9 +68,24 @@ class RuntimeProcess:
             env=self.runtime.environ(),
         )
         assert self.popen.stdin is not None
-        self.popen.stdin.write(json.dumps(dataclasses.asdict(self.spec)).encode())
-        self.popen.stdin.close()
-        self.sentinel = os.pidfd_open(self.popen.pid)  # readable once the process has exited
+        try:
+            self.popen.stdin.write(json.dumps(dataclasses.asdict(self.spec)).encode())
+            self.popen.stdin.close()
+        except BrokenPipeError:
+            self.popen.wait()
+            raise EvalHarnessError(
+                f"a worker of the {self.runtime.spec.name} runtime exited at once (exit code"
+                f" {self.popen.returncode}; its output is above); reinstall it with"
+                f" `evalharness runtime install {self.runtime.spec.name} --force`"
+            ) from None
+        try:
+            self.sentinel = os.pidfd_open(self.popen.pid)  # readable once the process exited
+        except OSError as exc:
+            self.popen.kill()
+            raise EvalHarnessError(
+                f"the {self.runtime.spec.name} runtime's workers need Linux >= 5.3 (pidfd_open:"
+                f" {exc.strerror})"
+            ) from None
 
     @property
     def exitcode(self) -> int | None:
@@ -84,7 +105,7 @@ class RuntimeProcess:
         try:
             self.popen.wait(timeout)
         except subprocess.TimeoutExpired:
-            return
+            return  # the caller kills it and joins again: the pidfd is closed then
         if self.sentinel >= 0:
             os.close(self.sentinel)
             self.sentinel = -1

@@ -369,13 +369,16 @@ def render_latex(report: CompareReport) -> str:
         "chi2": "McNemar chi-square",
         "none": "McNemar (no discordant pair: p = 1)",
     }
-    if report.inference == "scenes":
+    requested = pooled.mcnemar.requested if pooled else "auto"
+    if report.inference == "scenes" and requested == "auto":
         tested = (
             "two-sided paired McNemar tests (exact below the discordant-pair threshold, Yates"
             " above; the pooled row here: "
             + test.get(pooled.mcnemar.method if pooled else "", "McNemar")
             + ")"
         )
+    elif report.inference == "scenes":
+        tested = f"two-sided paired {test.get(requested, requested)} tests"
     else:
         tested = "two-sided cluster sign-flip tests over scenes"
     lines = [

@@ -23,7 +23,8 @@ from evalharness.record.reader import Run
 from evalharness.report.compare import (
     STAGE_NOTE,
     STAGE_TEST_NOTE,
-    _p,
+    _primary,
+    _reachable,
     _stage_table,
     _stage_test_table,
     _stage_test_title,
@@ -133,9 +134,13 @@ def _results_table(report: CompareReport) -> str:
             cell = pct(rates[j])
             if i > 0 and col in tables[i - 1]:
                 t = tables[i - 1][col]
-                star = "*" if t.p_holm < report.alpha and col != "pooled" else ""
-                star = "*" if col == "pooled" and t.p_value < report.alpha else star
-                cell += f" <small>(p={escape(_p(t.p_value))}{star})</small>"
+                if report.comparisons[i - 1].sequential is not None:
+                    # a sequential run: fixed-n p values are not valid after optional stopping
+                    cell += " <small>(seq)</small>"
+                else:
+                    decided = t.p_value if col == "pooled" else t.p_holm
+                    star = "*" if _reachable(t, report.alpha) and decided < report.alpha else ""
+                    cell += f" <small>(p={escape(_primary(t, report.alpha))}{star})</small>"
             html.append(f"<td{cls}>{cell}</td>")
         html.append("</tr>")
     html.append("</tbody></table>")
@@ -145,7 +150,8 @@ def _results_table(report: CompareReport) -> str:
         "<p class='legend'><span class='best'>best</span><span class='second'>second</span>"
         f" success rate (%) per task and pooled; (p=...) the paired p against the baseline"
         f" ({escape(test)} for the pooled row of the first comparison), answering"
-        f" {escape(question)}; * significant at alpha={report.alpha} (tasks: after Holm)."
+        f" {escape(question)}; * significant at alpha={report.alpha} (tasks: after Holm; the"
+        " pooled cell: its own p); (seq): a sequential run, whose fixed-n p is not valid."
         "</p>"
     )
     return "".join(html)
@@ -229,6 +235,7 @@ def _image(path: Path, alt: str) -> str:
 
 def _failed(run: Run) -> str:
     from evalharness.runner import error_groups, format_error_groups
+    from evalharness.suites import adapter_runtime
 
     frame = run.trials
     parts = []
@@ -239,7 +246,11 @@ def _failed(run: Run) -> str:
         return "".join(parts)
     failed = frame[(frame["status"] == "ok") & (~frame["success"].astype(bool))]["key"].tolist()
     path = shlex.quote(str(run.path))
-    if failed:
+    adapter = run.info["suite"]["adapter"]
+    if failed and (adapter == "manual" or adapter_runtime(adapter) is not None):
+        why = "real-robot trials" if adapter == "manual" else f"{adapter} trials (its runtime)"
+        parts.append(f"<p>{len(failed)} failed trial(s); `replay` does not support {why}.</p>")
+    elif failed:
         commands = [
             f"evalharness replay {path} --trial {shlex.quote(k)} -o"
             f" {shlex.quote('replay-' + k.replace('/', '_') + '.mcap')}"

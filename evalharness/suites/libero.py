@@ -267,7 +267,7 @@ class LiberoTaskEnv:
                         object_geoms=inner.get_object(self.target[0]),
                     )
                 ),
-                "lifted": bool(obs["grasp_pos"][2] > self._start_z + 0.04),
+                "lifted": bool(obs["object_pos"][2] > self._start_z + 0.04),
             }
         return StepResult(obs, bool(done), stages)
 
