@@ -89,7 +89,9 @@ def test_compare_formats(runs, cli, tmp_path):
     assert r"\textbf{100.0}" in better_row and r"\scriptsize" in better_row
     assert r"\underline" in next(line for line in tex.splitlines() if line.startswith("base"))
     html = cli("compare", str(runs["base"]), str(runs["worse"]), "--format", "html")
-    assert html.returncode == 0 and html.stdout.count("<table>") == 2  # results + stages
+    # the comparison, the highlighted results, the stages and the stage tests; the provenance
+    assert html.returncode == 0 and html.stdout.count("<table>") == 4
+    assert html.stdout.count("<table class='prov'>") == 1
     assert "<td>pooled</td>" in html.stdout
     csv = cli("compare", str(runs["base"]), str(runs["worse"]), "--format", "csv")
     frame = pd.read_csv(pd.io.common.StringIO(csv.stdout))
