@@ -1,6 +1,8 @@
-"""`evalharness correlate`: a recorded per-trial metric against success, per episode, on a real
-run of the reference policy whose geometric noise varies across episodes; checked against scipy
-on the same per-episode table built here, and the interval's coverage by seeded simulation."""
+"""`evalharness correlate`: a recorded per-trial metric against success, per episode, on real
+runs: the oracle with action noise (success varies by episode; Meta-World's `obj_to_target`
+metric), checked against scipy on the same per-episode table built here; the reference policy
+whose geometric noise varies across episodes (`geom_noise_by_episode`: the dose and `geom_rmse`
+recorded per trial); the intervals' coverage by seeded simulation."""
 
 from __future__ import annotations
 
@@ -20,10 +22,24 @@ adapter = "metaworld"
 seed = 11
 episodes = 12
 trials = 2
-horizon = 60
+horizon = {horizon}
 [[tasks]]
 name = "reach-v3"
 """
+
+
+@pytest.fixture(scope="module")
+def oracle_run(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("corr-oracle")
+    suite = tmp / "corr.toml"
+    suite.write_text(SCENARIO.format(horizon=100))
+    out = tmp / "oracle.mcap"
+    proc = run_cli(
+        "run", "--policy", "plugin:oracle", "--policy-arg", "noise_std=1.5", "--suite",
+        str(suite), "-o", str(out), "--quiet",
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    return out
 
 
 @pytest.fixture(scope="module")
@@ -31,7 +47,7 @@ def noisy_run(tiny_checkpoints, tmp_path_factory):
     ckpts, _ = tiny_checkpoints
     tmp = tmp_path_factory.mktemp("corr")
     suite = tmp / "corr.toml"
-    suite.write_text(SCENARIO)
+    suite.write_text(SCENARIO.format(horizon=60))
     out = tmp / "noisy.mcap"
     proc = run_cli(
         "run",
@@ -51,19 +67,17 @@ def noisy_run(tiny_checkpoints, tmp_path_factory):
     return out
 
 
-def test_spearman_and_kendall_match_scipy_on_the_episode_table(noisy_run, tmp_path):
-    trials = read_run(noisy_run).trials
-    # the dose really varies by episode: the recorded noise std follows the list
-    doses = trials.groupby("episode")["metric.geom_noise_std"].first()
-    assert list(doses) == [0.0, 0.01, 0.03, 0.1, 0.3, 1.0] * 2
+def test_spearman_and_kendall_match_scipy_on_the_episode_table(oracle_run, tmp_path):
+    trials = read_run(oracle_run).trials
     table = trials.groupby(["task", "episode"]).agg(
-        rmse=("metric.geom_rmse", "mean"), success=("success", "mean")
+        dist=("metric.obj_to_target", "mean"), success=("success", "mean")
     )
-    rho, p_rho = stats.spearmanr(table["rmse"], table["success"])
-    tau, p_tau = stats.kendalltau(table["rmse"], table["success"])
+    assert table["success"].nunique() > 1  # the noise makes success vary by episode
+    rho, p_rho = stats.spearmanr(table["dist"], table["success"])
+    tau, p_tau = stats.kendalltau(table["dist"], table["success"])
     plot = tmp_path / "corr.png"
     proc = run_cli(
-        "correlate", str(noisy_run), "--metric", "geom_rmse", "--json", "--plot", str(plot)
+        "correlate", str(oracle_run), "--metric", "obj_to_target", "--json", "--plot", str(plot)
     )
     assert proc.returncode == 0, proc.stderr
     got = json.loads(proc.stdout)
@@ -79,8 +93,22 @@ def test_spearman_and_kendall_match_scipy_on_the_episode_table(noisy_run, tmp_pa
     assert spearman["low"] == pytest.approx(math.tanh(z - 1.959963984540054 * se), abs=1e-9)
     assert spearman["high"] == pytest.approx(math.tanh(z + 1.959963984540054 * se), abs=1e-9)
     assert plot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    text = run_cli("correlate", str(noisy_run), "--metric", "geom_rmse", "--by", "trial").stdout
-    assert "per trial: n = 24" in text and "spearman" in text
+    text = run_cli("correlate", str(oracle_run), "--metric", "obj_to_target", "--by", "trial")
+    assert "per trial: n = 24" in text.stdout and "spearman" in text.stdout
+
+
+def test_the_reference_policy_records_a_geometric_noise_dose_per_episode(noisy_run):
+    trials = read_run(noisy_run).trials
+    doses = trials.groupby("episode")["metric.geom_noise_std"].first()
+    assert list(doses) == [0.0, 0.01, 0.03, 0.1, 0.3, 1.0] * 2  # cycling through the list
+    rmse = trials.groupby("metric.geom_noise_std")["metric.geom_rmse"].mean()
+    assert list(rmse.index) == sorted(rmse.index) and rmse.is_monotonic_increasing
+    assert rmse.iloc[0] == 0.0 and rmse.iloc[-1] > 0.5  # the realised error follows the dose
+    proc = run_cli("correlate", str(noisy_run), "--metric", "geom_rmse")
+    if trials.groupby("episode")["success"].mean().nunique() == 1:  # a tiny model: all alike
+        assert proc.returncode == 2 and "success is the same in every episode" in proc.stderr
+    else:
+        assert proc.returncode == 0 and "geom_rmse vs success, per episode" in proc.stdout
 
 
 def test_the_intervals_cover_as_they_say():
@@ -105,12 +133,12 @@ def test_the_intervals_cover_as_they_say():
         assert 0.93 <= hits / sims <= 0.97, (name, hits / sims)
 
 
-def test_correlate_refuses_what_it_cannot_compute(noisy_run, tmp_path):
+def test_correlate_refuses_what_it_cannot_compute(oracle_run, tmp_path):
     cases = [
-        (["--metric", "nope"], "no metric 'nope' recorded (its metrics: geom_noise_std, geom_rmse"),
-        (["--metric", "geom_rmse", "--plot", str(tmp_path / "x.jpg")], "--plot must end in"),
-        (["--metric", "geom_rmse", "--confidence", "1.5"], "--confidence must be in"),
+        (["--metric", "nope"], "no metric 'nope' recorded (its metrics: obj_to_target)"),
+        (["--metric", "obj_to_target", "--plot", str(tmp_path / "x.jpg")], "--plot must end in"),
+        (["--metric", "obj_to_target", "--confidence", "1.5"], "--confidence must be in"),
     ]
     for args, message in cases:
-        proc = run_cli("correlate", str(noisy_run), *args)
+        proc = run_cli("correlate", str(oracle_run), *args)
         assert proc.returncode == 2 and message in proc.stderr, (args, proc.stderr)
