@@ -77,3 +77,28 @@ def test_outcomes_do_not_depend_on_worker_count_or_history(adapter):
     for t in trials[:3]:
         r = run_trial(t, suite.make_env(t.key.task, {}), OraclePolicy(noise_std=0.6), adapter)
         assert (r.status, r.success, r.steps, r.stages) == runs[0][t.key]
+
+
+def test_a_worker_keeps_a_bounded_number_of_envs_and_the_same_outcomes():
+    """A worker closes its least recently used env beyond MAX_CACHED_ENVS (LIBERO-90 has 90
+    tasks at ~300 MB an env): the outcomes are those of fresh envs."""
+    from evalharness.executors.local import MAX_CACHED_ENVS, run_cached
+
+    tasks = ["reach-v3", "push-v3", "drawer-close-v3", "button-press-topdown-v3", "window-open-v3",
+             "door-open-v3"]  # fmt: skip
+    trials = parse_scenario(
+        'name = "cache"\nadapter = "metaworld"\nseed = 3\nepisodes = 1\ntrials = 1\n'
+        "horizon = 40\n" + "".join(f'[[tasks]]\nname = "{t}"\n' for t in tasks)
+    ).trials()
+    suite = load_adapter("metaworld")
+    policy = OraclePolicy(noise_std=0.6)
+    envs: dict = {}
+    cached = []
+    for t in [*trials, trials[0]]:  # the first task again, after it was evicted
+        r = run_cached(t, suite, envs, policy, "metaworld")
+        cached.append((r.status, r.success, r.steps, r.stages))
+        assert len(envs) <= MAX_CACHED_ENVS
+    assert [key[0] for key in envs] == [*tasks[-(MAX_CACHED_ENVS - 1) :], tasks[0]]
+    for t, got in zip([*trials, trials[0]], cached, strict=True):
+        r = run_trial(t, suite.make_env(t.key.task, {}), OraclePolicy(noise_std=0.6), "metaworld")
+        assert (r.status, r.success, r.steps, r.stages) == got, t.key

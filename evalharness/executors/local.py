@@ -53,14 +53,27 @@ def _env_key(trial: Trial) -> tuple[str, str]:
     return trial.key.task, json.dumps(dict(trial.options), sort_keys=True, default=str)
 
 
+MAX_CACHED_ENVS = 4  # per worker: a LIBERO env holds ~300 MB, and a suite may have 130 tasks
+
+
 def run_cached(
     trial: Trial, suite: Any, envs: dict[tuple[str, str], Any], policy: Any, adapter: str
 ) -> TrialRecord:
     """Run `trial` in the worker's env for its task and options (built on first use, kept in
-    `envs`); a failure to build it is the trial's ``error`` record."""
+    `envs`, the least recently used closed beyond MAX_CACHED_ENVS: the scheduler hands a worker
+    more of the task it has, so rebuilds are rare); a failure to build it is the trial's
+    ``error`` record. Outcomes do not depend on the cache: every reset is complete."""
     key = _env_key(trial)
     try:
-        if key not in envs:
+        if key in envs:
+            envs[key] = envs.pop(key)  # the most recently used last
+        else:
+            while len(envs) >= MAX_CACHED_ENVS:
+                oldest = envs.pop(next(iter(envs)))
+                try:
+                    oldest.close()
+                except Exception:  # closing is best effort
+                    pass
             envs[key] = suite.make_env(trial.key.task, trial.options)
     except Exception as exc:
         return TrialRecord.failed(

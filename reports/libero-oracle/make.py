@@ -2,9 +2,10 @@
 suite, at action noise 0 and 0.1, with throughput. Run from the repository's root (after
 `evalharness runtime install libero`):
 
-    python reports/libero-oracle/make.py
+    python reports/libero-oracle/make.py [SUITE:NOISE ...]
 
-Writes reports/libero-oracle/oracle.md, oracle.json and one run file per (suite, noise)."""
+Writes reports/libero-oracle/oracle.md, oracle.json and one run file per (suite, noise); with
+arguments (e.g. libero-90:0.1) only those are run again, the others kept from oracle.json."""
 
 from __future__ import annotations
 
@@ -23,12 +24,22 @@ NOISE = (0.0, 0.1)
 
 
 def main() -> None:
+    only = set(sys.argv[1:])
+    previous = {}
+    if only and (OUT / "oracle.json").exists():
+        previous = {
+            f"{r['suite']}:{r['noise_std']:g}": r
+            for r in json.loads((OUT / "oracle.json").read_text())
+        }
     rows = []
     for suite, episodes in EPISODES.items():
         folder = suite.replace("-", "_")
         tasks = [t for t, i in task_table().items() if i["suite"] == folder]
         covered = [t for t in tasks if pick_and_place(t) is not None]
         for noise in NOISE:
+            if only and f"{suite}:{noise:g}" not in only:
+                rows.append(previous[f"{suite}:{noise:g}"])
+                continue
             out = OUT / f"{suite}-noise{noise:g}.mcap"
             cmd = [
                 "evalharness", "run", "--policy", "plugin:oracle",
