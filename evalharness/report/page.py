@@ -40,7 +40,8 @@ h1{font-size:1.5em}h2{font-size:1.2em;margin-top:2em;border-bottom:1px solid #dd
 table{border-collapse:collapse;margin:.8em 0;font-size:.92em}
 td,th{border:1px solid #ccc;padding:3px 7px;text-align:right;vertical-align:top}
 td:first-child,th:first-child{text-align:left}
-th{background:#f4f4f4}
+th{background:#f4f4f4;overflow-wrap:anywhere;min-width:4em}
+code{overflow-wrap:anywhere}
 td.best{background:#c8efc0;font-weight:600}td.second{background:#fbf1b3}
 small{color:#555}
 .legend span{display:inline-block;padding:0 .6em;margin-right:.6em;border:1px solid #ccc}
@@ -160,12 +161,15 @@ def _results_table(report: CompareReport) -> str:
 def _forest(report: CompareReport) -> str:
     """Per-task and pooled differences (other - baseline, points) with their intervals."""
     rows: list[tuple[str, float, float, float, bool]] = []
+    several = len(report.comparisons) > 1
     for c in report.comparisons:
         for t in [*c.tasks, c.pooled]:
-            rows.append(
-                (f"{c.run}: {t.task}", t.diff.estimate, t.diff.low, t.diff.high, t is c.pooled)
-            )
-    width, left, right, top, step = 1000, 330, 190, 30, 22
+            label = f"{c.run}: {t.task}" if several else t.task
+            rows.append((label, t.diff.estimate, t.diff.low, t.diff.high, t is c.pooled))
+    longest = max((len(r[0]) for r in rows), default=10)
+    left = int(min(700, 30 + 6.8 * longest))  # room for the labels (12 px sans-serif)
+    right, top, step = 190, 30, 22
+    width = left + 520 + right
     height = top + step * len(rows) + 40
     lo = min([-0.1, *(r[2] for r in rows if r[2] == r[2])])
     hi = max([0.1, *(r[3] for r in rows if r[3] == r[3])])

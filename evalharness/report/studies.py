@@ -291,8 +291,7 @@ def variance_figure(rows: Sequence[VarianceRow], title: str = "") -> Any:
     ax.set_ylabel("std of the success rate (points)")
     repeats = len(rows[0].rates) if rows else 0
     ax.set_title(
-        (f"{title}\n" if title else "")
-        + f"spread over {repeats} repeats per count"
+        (f"{title}\n" if title else "") + f"spread over {repeats} repeats per count"
         f" (N = {', '.join(str(r.n_trials) for r in rows)} trials per evaluation)",
         fontsize=9,
     )

@@ -19,7 +19,13 @@ from evalharness.record.reader import read_run
 from evalharness.suites.libero import pick_and_place, task_table
 
 OUT = Path("reports/libero-oracle")
-EPISODES = {"libero-spatial": 5, "libero-object": 5, "libero-goal": 5, "libero-10": 5, "libero-90": 1}
+EPISODES = {
+    "libero-spatial": 5,
+    "libero-object": 5,
+    "libero-goal": 5,
+    "libero-10": 5,
+    "libero-90": 1,
+}
 NOISE = (0.0, 0.1)
 
 
@@ -42,10 +48,26 @@ def main() -> None:
                 continue
             out = OUT / f"{suite}-noise{noise:g}.mcap"
             cmd = [
-                "evalharness", "run", "--policy", "plugin:oracle",
-                "--policy-arg", f"noise_std={noise:g}", "--suite", suite,
-                "--tasks", ",".join(covered), "--episodes", str(episodes), "--trials", "1",
-                "--workers", "2", "-o", str(out), "--force", "--quiet",
+                "evalharness",
+                "run",
+                "--policy",
+                "plugin:oracle",
+                "--policy-arg",
+                f"noise_std={noise:g}",
+                "--suite",
+                suite,
+                "--tasks",
+                ",".join(covered),
+                "--episodes",
+                str(episodes),
+                "--trials",
+                "1",
+                "--workers",
+                "2",
+                "-o",
+                str(out),
+                "--force",
+                "--quiet",
             ]
             begin = time.monotonic()
             subprocess.run(cmd, check=True)
@@ -75,7 +97,8 @@ def main() -> None:
         "starting the workers and the policy service). Tasks: those whose goal puts one object",
         "in or on another (the others have no scripted expert).",
         "",
-        "| suite | noise_std | tasks covered | trials | success | rate % | errors | trials/s | steps/s |",
+        "| suite | noise_std | tasks covered | trials | success | rate % | errors | trials/s"
+        " | steps/s |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
