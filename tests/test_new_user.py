@@ -616,14 +616,14 @@ def test_markdown_tables_render_as_tables(tmp_path, cli):
     md = cli("compare", str(a), str(b), "--format", "md")
     assert md.returncode == 0
     html, tables = _tables(md.stdout)
-    assert len(tables) == 2  # the results and the stage table
+    assert len(tables) == 3  # the results, the stage table and the per-stage tests
     for cells in tables:
         assert len(set(cells)) == 1, cells
     assert "success | grasped" in html  # the escaped pipe shows as text in its header cell
     summary = tmp_path / "summary.md"
     cli("gate", str(a), str(b), env={"GITHUB_STEP_SUMMARY": str(summary)})
     _, tables = _tables(summary.read_text())
-    assert len(tables) == 2 and all(len(set(c)) == 1 for c in tables)
+    assert len(tables) == 3 and all(len(set(c)) == 1 for c in tables)
 
 
 # 12. The pooled row says what it is; the task mean shows beside it when they differ.
