@@ -405,3 +405,24 @@ def test_import_reads_spreadsheet_csv_and_refuses_short_rows(tmp_path):
         )
         assert proc.returncode == 2 and message in proc.stderr, proc.stderr
         assert "Traceback" not in proc.stderr and not (tmp_path / "x").exists()
+
+
+def test_quit_saves_and_prints_the_resume_command(tmp_path):
+    scenario = small(tmp_path)
+    out = tmp_path / "rec"
+    child = spawn(scenario, out)
+    next_trial(child)
+    child.send("2")
+    child.expect("recorded: .*approach, grasp; failure")
+    next_trial(child)
+    child.send("q")
+    child.expect(r"stopped: 1 of 4 recorded; to resume: evalharness record")
+    child.expect(pexpect.EOF)
+    child.wait()
+    assert child.exitstatus == 0
+    frames = [read_run(out / f"{p}.mcap").trials for p in ("a", "b")]
+    assert sum(len(f) for f in frames) == 1
+    events = [
+        json.loads(line)["event"] for line in (out / "session.jsonl").read_text().splitlines()
+    ]
+    assert events[-1] == "stop"
