@@ -161,7 +161,7 @@ def test_fast_table_path_reads_the_same_frame_as_the_messages(tmp_path):
 
 def test_version_1_files_still_read():
     # a schema-1 file written by evalharness before schema 2 (the sweep report's first epoch)
-    v1 = ROOT / "tests" / "data" / "schema-v1-epoch_1.mcap"
+    v1 = ROOT / "tests" / "fixtures" / "schema-v1-epoch_1.mcap"
     run = read_run(v1)
     assert run.info["schema_version"] == 1 and run.complete and run.damaged == 0
     assert len(run.trials) == run.planned == 20
