@@ -166,7 +166,7 @@ class Runtime:
         return out
 
 
-def _pip(runtime: Runtime, args: list[str], say: Callable[[str], None]) -> None:
+def _pip(runtime: Runtime, args: list[str]) -> None:
     cmd = [str(runtime.python), "-m", "pip", "install", "--disable-pip-version-check", *args]
     proc = subprocess.run(cmd, capture_output=True, text=True)
     if proc.returncode != 0:
@@ -256,9 +256,9 @@ def install(name: str, force: bool = False, say: Callable[[str], None] = print) 
             raise EvalHarnessError(f"cannot create a venv at {runtime.path}: {proc.stderr.strip()}")
     (runtime.path / MARKER).unlink(missing_ok=True)
     say(f"installing {', '.join(runtime.spec.requirements)}")
-    _pip(runtime, ["-q", *runtime.spec.requirements], say)
+    _pip(runtime, ["-q", *runtime.spec.requirements])
     say(f"installing {', '.join(runtime.spec.no_deps)} (without their dependencies)")
-    _pip(runtime, ["-q", "--no-deps", *runtime.spec.no_deps], say)
+    _pip(runtime, ["-q", "--no-deps", *runtime.spec.no_deps])
     provenance = _libero_setup(runtime) if name == "libero" else None
     if provenance is not None:
         say(

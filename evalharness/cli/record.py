@@ -47,7 +47,8 @@ def _load(scenario_path: str, policies: str | None) -> tuple[Any, tuple[str, ...
     return scenario, policies_of(scenario, _split(policies))
 
 
-def _command() -> str:
+def command_line() -> str:
+    """This invocation as a shell command (recorded in run files and pages)."""
     return "evalharness " + " ".join(shlex.quote(a) for a in sys.argv[1:])
 
 
@@ -97,7 +98,7 @@ def session(
         }
     )
     write_cards(scenario, out_dir / "setup-cards.md")
-    command = _command()
+    command = command_line()
     write_runs(out_dir, scenario, names, journal, command)
     Session(scenario, names, schedule(scenario, names), journal, out_dir, command).run()
 
@@ -328,7 +329,7 @@ def import_cmd(csv_path: Path, scenario_path: str, policies: str | None, out_dir
     order = {(s.key, s.policy): s.index for s in schedule(scenario, names)}
     for outcome in sorted(outcomes, key=lambda o: order[(o["key"], o["policy"])]):
         journal.append(outcome)
-    paths = write_runs(out_dir, scenario, names, journal, _command())
+    paths = write_runs(out_dir, scenario, names, journal, command_line())
     click.echo(f"imported {len(outcomes)} trials: {', '.join(str(p) for p in paths.values())}")
 
 

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import shlex
-import sys
 from pathlib import Path
 
 import click
@@ -67,8 +65,9 @@ def report(
     result = compare_runs(
         base, rest, allow_partial, errors, method, threshold, alpha, labels, inference
     )
-    command = "evalharness " + " ".join(shlex.quote(a) for a in sys.argv[1:])
-    write_text(output, render_page(result, sweeps, variances, command))
+    from evalharness.cli.record import command_line
+
+    write_text(output, render_page(result, sweeps, variances, command_line()))
     for warning in report_warnings(result):
         click.echo(f"warning: {warning}", err=True)
     click.echo(f"wrote {output}")

@@ -55,7 +55,6 @@ from evalharness.suites import StepResult
 OPTIONS = {"camera_obs", "cameras", "camera_size", "wait_steps", "control_freq"}
 NOOP = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0])
 INIT_STATES = 50  # per task, in every suite (a test checks the installed files)
-SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10", "libero_90")
 
 
 @cache
@@ -183,10 +182,6 @@ class LiberoTaskEnv:
         self.action_high = np.ones(7)
         self._start_z = 0.0
         self._grasp_offset = np.zeros(3)
-
-    @property
-    def episodes(self) -> int:
-        return len(self.init_states)
 
     def reset(self, trial: Trial) -> dict[str, Any]:
         episode = trial.key.episode
