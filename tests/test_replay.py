@@ -106,6 +106,27 @@ def test_replay_failures_reproduces_and_records_every_step(recorded, cli):
     assert any("reproduced" in text for text in logs)
 
 
+COMMITTED = Path(__file__).parent / "fixtures" / "oracle-noisy-mt10.mcap"
+
+
+def test_replay_failures_of_a_committed_run_file(tmp_path, cli):
+    """A run file recorded on another machine and committed (the Meta-World oracle with action
+    noise 1.5, 12 trials, seed 42) replays from the file alone: every failed trial reproduces."""
+    run = read_run(COMMITTED)
+    failed = run.trials[~run.trials["success"]].sort_values("key")
+    assert run.complete and len(failed) == 5
+    out = tmp_path / "failures.mcap"
+    proc = cli("replay", str(COMMITTED), "--failures", "-o", str(out))
+    assert proc.returncode == 0, proc.stderr
+    assert "replayed 5 trials: all reproduced" in proc.stdout
+    replay = read_run(out).trials.sort_values("key")
+    for name in ("key", "status", "success", "steps", "stage.near_object", "stage.grasped"):
+        assert list(replay[name]) == list(failed[name]), name
+    topics = channels(out)
+    assert len(topics["/replay/action"]) == int(failed["steps"].sum())
+    assert {s for _, s, _ in topics["/replay/tf"]} == {"foxglove.FrameTransforms"}
+
+
 def test_replay_with_cameras_writes_jpeg_frames(recorded, cli):
     from PIL import Image
 
