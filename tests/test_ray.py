@@ -381,3 +381,41 @@ def test_a_lost_node_reruns_its_trials_elsewhere(cluster, tmp_path):
     execution = run_file.execution[-1]
     assert execution["worker_losses"] >= 1 and execution["reruns"] >= 1
     # (the last test of the module: the cluster keeps one node until the fixture stops it)
+
+
+def test_ray_is_never_imported_by_help_or_a_local_run(tmp_path):
+    """`ray` is an optional extra: `--help` and a local run never import it (no cluster here)."""
+    probe = (
+        "import atexit, sys\n"
+        "atexit.register(lambda: print('RAY-LOADED' if 'ray' in sys.modules else 'NO-RAY'))\n"
+        "from evalharness.cli import main\n"
+        "sys.argv = ['evalharness', *sys.argv[1:]]\n"
+        "main()\n"
+    )
+    out = tmp_path / "local.mcap"
+    for args in (
+        ["--help"],
+        ["run", "--help"],
+        [
+            "run",
+            "--policy",
+            "plugin:oracle",
+            "--suite",
+            "metaworld-mt10",
+            "--tasks",
+            "reach-v3",
+            "--episodes",
+            "1",
+            "--trials",
+            "2",
+            "--out",
+            str(out),
+            "--quiet",
+        ],
+    ):
+        proc = subprocess.run(
+            [sys.executable, "-c", probe, *args], capture_output=True, text=True, timeout=300
+        )
+        assert proc.returncode == 0, proc.stderr
+        assert proc.stdout.rstrip().endswith("NO-RAY"), (args, proc.stdout[-200:])
+    assert read_run(out).complete
