@@ -379,6 +379,7 @@ def test_a_lost_node_reruns_its_trials_elsewhere(cluster, tmp_path):
     assert len(keys) == len(set(keys)) == run_file.planned == 16
     assert outcomes(out) == outcomes(local)
     execution = run_file.execution[-1]
+    print("execution:", execution)  # shown with -rP: the losses and re-runs of this run
     assert execution["worker_losses"] >= 1 and execution["reruns"] >= 1
     # (the last test of the module: the cluster keeps one node until the fixture stops it)
 
