@@ -298,3 +298,37 @@ def test_a_served_policy_replays_through_its_server(recorded, cli):
             env=env,
         )
         assert proc.returncode == 2 and "checkpoint differs" in proc.stderr
+
+
+def test_changed_policy_code_is_a_warning_and_the_outcome_check_decides(tmp_path, cli):
+    """A file plugin edited after the run (a comment only): replay warns that the code differs,
+    then the outcomes still reproduce (exit 0); an edit that changes behaviour is exit 4."""
+    plugin = tmp_path / "mypolicy.py"
+    source = (
+        "from evalharness.policies.oracle import OraclePolicy\n\n\n"
+        "def make(checkpoint=None):\n"
+        "    return OraclePolicy(checkpoint, noise_std=0.0)\n"
+    )
+    plugin.write_text(source)
+    scenario = tmp_path / "mw.toml"
+    scenario.write_text(SCENARIO.replace("horizon = 40", "horizon = 150"))
+    run_file = tmp_path / "run.mcap"
+    proc = cli("run", "--policy", f"{plugin}:make", "--suite", str(scenario), "-o", str(run_file))
+    assert proc.returncode == 0, proc.stderr
+    plugin.write_text(source + "# edited after the run\n")
+    proc = cli("replay", str(run_file), "--all", "-o", str(tmp_path / "r1.mcap"))
+    assert proc.returncode == 0, proc.stderr
+    assert "warning: the policy's code differs from the recorded one" in proc.stderr
+    assert "replayed 3 trials: all reproduced" in proc.stdout
+    assert read_run(run_file).trials["success"].all()
+    still = (  # the edit that matters: the arm no longer moves
+        "\n\nclass Still(OraclePolicy):\n"
+        "    def act(self, obs):\n"
+        "        return 0.0 * super().act(obs)\n\n\n"
+        "def make(checkpoint=None):  # noqa: F811\n"
+        "    return Still(checkpoint, noise_std=0.0)\n"
+    )
+    plugin.write_text(source + still)
+    proc = cli("replay", str(run_file), "--all", "-o", str(tmp_path / "r2.mcap"))
+    assert proc.returncode == 4 and "code differs" in proc.stderr
+    assert "did not reproduce" in proc.stderr
