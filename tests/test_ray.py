@@ -7,9 +7,11 @@ from __future__ import annotations
 
 import os
 import secrets
+import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -144,6 +146,56 @@ def outcomes(path: Path) -> list[tuple]:
 
 def run(*args: str, env: dict | None = None) -> subprocess.CompletedProcess[str]:
     return run_cli("run", *args, "--quiet", env={**ENV, **(env or {})})
+
+
+def test_without_an_address_a_local_cluster_is_started_for_the_run(tmp_path):
+    """No --ray-address, no $RAY_ADDRESS, no token, and /tmp/ray naming a cluster that was
+    killed (as `kill -9` or a crash leaves it): the run starts a Ray cluster of its own (Ray
+    makes the token), runs every trial and stops that cluster. Runs before the module's
+    cluster exists, so that no other Ray runs on the machine."""
+    import psutil
+
+    ray_tmp = Path(tempfile.mkdtemp(prefix="ehray", dir="/tmp"))  # short: Ray's socket paths
+    (ray_tmp / "ray").mkdir()
+    (ray_tmp / "ray" / "ray_current_cluster").write_text(f"127.0.0.1:{free_port()}")
+    home = tmp_path / "home"
+    home.mkdir()
+    env = {k: v for k, v in os.environ.items() if not k.startswith("RAY_")}
+    env |= {"HOME": str(home), "RAY_TMPDIR": str(ray_tmp), "RAY_USAGE_STATS_ENABLED": "0"}
+    out = tmp_path / "local-ray.mcap"
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "evalharness",
+            "run",
+            "--policy",
+            "plugin:oracle",
+            "--quiet",
+            "--suite",
+            str(scenario(tmp_path, episodes=1)),
+            "--executor",
+            "ray",
+            "-o",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        env=env,
+    )
+    assert proc.returncode == 0, proc.stderr
+    run_file = read_run(out)
+    assert run_file.complete and len(run_file.trials) == 4
+    assert run_file.execution[-1]["executor"] == "ray"
+    assert (home / ".ray" / "auth_token").exists()
+    deadline = time.monotonic() + 30
+    while any(
+        str(ray_tmp) in " ".join(p.info["cmdline"] or []) for p in psutil.process_iter(["cmdline"])
+    ):
+        assert time.monotonic() < deadline, "the run's Ray cluster outlived the run"
+        time.sleep(0.5)
+    shutil.rmtree(ray_tmp, ignore_errors=True)
 
 
 def test_ray_gives_the_local_outcomes_oracle_and_learned(cluster, tmp_path, tiny_checkpoints):

@@ -69,6 +69,28 @@ def _check_reachable(address: str, timeout: float = 5.0) -> None:
         ) from None
 
 
+def _local_cluster_runs() -> bool:
+    """Whether a Ray cluster runs on this machine. Ray's own lookup (`address="auto"`, and a bare
+    `ray.init()`) trusts /tmp/ray/ray_current_cluster, which a cluster that was killed rather
+    than `ray stop`ped leaves behind: then it tries to join a dead address (and, with token
+    authentication, fails for want of that dead cluster's token) instead of starting one."""
+    try:
+        from ray._private import services
+
+        if services.find_gcs_addresses():
+            return True
+        address = services.find_bootstrap_address(None)
+    except Exception:  # Ray's internals moved: let Ray decide as before
+        return True
+    if not address:
+        return False
+    try:
+        _check_reachable(address, timeout=2.0)
+    except EvalHarnessError:
+        return False
+    return True
+
+
 def trial_to_data(trial: Trial) -> dict[str, Any]:
     data = dataclasses.asdict(trial)
     data["options"] = dict(trial.options)
@@ -280,12 +302,11 @@ class RayExecutor:
             try:
                 if address:
                     ray.init(address=address, **kwargs)
-                else:  # join a local cluster if one runs, else start one for this run
-                    try:
-                        ray.init(address="auto", **kwargs)
-                    except ConnectionError:
-                        ray.init(**kwargs)
-                        self._started_ray = True
+                elif _local_cluster_runs():  # join the cluster running on this machine
+                    ray.init(address="auto", **kwargs)
+                else:  # start one for this run (Ray makes its token if there is none)
+                    ray.init(address="local", **kwargs)
+                    self._started_ray = True
             except Exception as exc:
                 where = f"the Ray cluster at {address}" if address else "a local Ray cluster"
                 cause = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__

@@ -50,7 +50,8 @@ def main() -> None:
     import ray
 
     begin = time.perf_counter()
-    ray.init(include_dashboard=False, log_to_driver=False, logging_level="ERROR")
+    # a new cluster of this machine, whatever a killed one left in /tmp/ray
+    ray.init(address="local", include_dashboard=False, log_to_driver=False, logging_level="ERROR")
     cluster_start = time.perf_counter() - begin
     tmp = Path(tempfile.mkdtemp(prefix="evalharness-bench-ray-"))
     results: dict[tuple[str, int], list[tuple[float, float]]] = {}
