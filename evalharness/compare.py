@@ -381,8 +381,8 @@ def _table(
         how,
         low,
         len(bk),
-        tuple(int(x) for x in bk),
-        tuple(int(x) for x in ck),
+        tuple(bk.tolist()),
+        tuple(ck.tolist()),
     )
 
 
@@ -399,7 +399,8 @@ def compare_pairing(
     cluster_ids = task_codes.astype(np.int64) * width + episodes  # a code per (task, episode)
     used = np.unique(cluster_ids)
     names = np.empty(int(used.max()) + 1 if len(used) else 0, dtype=object)
-    names[used] = [f"{tasks[u // width]}/{u % width}" for u in used.tolist()]
+    task_of = np.asarray(tasks, dtype=object)[used // width].tolist()
+    names[used] = [f"{t}/{e}" for t, e in zip(task_of, (used % width).tolist(), strict=True)]
     sb_all, so_all = f["success_base"].to_numpy(bool), f["success_other"].to_numpy(bool)
     by_task = np.argsort(task_codes, kind="stable")
     bounds = np.searchsorted(task_codes[by_task], np.arange(len(tasks) + 1))

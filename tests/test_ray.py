@@ -5,6 +5,7 @@ that crashes its worker every time is recorded as an error after a bounded numbe
 
 from __future__ import annotations
 
+import json
 import os
 import secrets
 import shutil
@@ -236,6 +237,66 @@ def test_ray_gives_the_local_outcomes_oracle_and_learned(cluster, tmp_path, tiny
         ray_run = read_run(remote)
         assert ray_run.complete and ray_run.execution[-1]["executor"] == "ray"
         assert ray_run.execution[-1]["reruns"] == 0
+
+
+def test_sweep_and_variance_on_ray_give_the_local_run_files(cluster, tmp_path, tiny_checkpoints):
+    """`sweep` and `variance` take `--executor ray` too: every run file they write (each
+    checkpoint and the confirmation; each repeat of each trials-per-episode) has the outcomes
+    of the same study run locally, and the study's report picks the same."""
+    ckpts, _ = tiny_checkpoints
+    sc = str(scenario(tmp_path, episodes=2, horizon=40))
+    ray_args = ["--executor", "ray", "--ray-address", cluster.address]
+    studies = {
+        "sweep": [
+            "--policy",
+            "plugin:early_fusion",
+            "--checkpoints",
+            str(ckpts / "early_fusion" / "epoch_{epoch}.pt"),
+            "--epochs",
+            "1,2",
+            "--tasks",
+            "reach-v3",
+            "--trials",
+            "1",
+        ],
+        "variance": [
+            "--policy",
+            "plugin:oracle",
+            "--policy-arg",
+            "noise_std=1.0",
+            "--trials-per-episode",
+            "1,2",
+            "--repeats",
+            "2",
+        ],
+    }
+    for study, args in studies.items():
+        dirs = {}
+        for where, extra in (("local", []), ("ray", ray_args)):
+            dirs[where] = tmp_path / f"{study}-{where}"
+            proc = run_cli(
+                study,
+                *args,
+                "--suite",
+                sc,
+                "--workers",
+                "2",
+                "--out-dir",
+                str(dirs[where]),
+                "--quiet",
+                *extra,
+                env=ENV,
+            )
+            assert proc.returncode == 0, proc.stderr
+        files = sorted(p.name for p in dirs["local"].glob("*.mcap"))
+        assert len(files) == (3 if study == "sweep" else 4)
+        assert sorted(p.name for p in dirs["ray"].glob("*.mcap")) == files
+        for name in files:
+            assert outcomes(dirs["ray"] / name) == outcomes(dirs["local"] / name), (study, name)
+            assert read_run(dirs["ray"] / name).execution[-1]["executor"] == "ray"
+        local, remote = (json.loads((dirs[w] / f"{study}.json").read_text()) for w in dirs)
+        key = "best_epoch" if study == "sweep" else "rows"
+        assert remote[key] == local[key]
 
 
 def test_a_trial_that_kills_its_worker_is_an_error_after_bounded_attempts(cluster, tmp_path):

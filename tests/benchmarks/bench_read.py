@@ -8,13 +8,17 @@ with the real writer (one chunk per trial, flushed), then measures, side by side
 * reading one file with every message decoded (records=True, the path of a file without its
   table, e.g. an interrupted one), extrapolated from a 10^5-trial prefix file.
 
-Usage: python tests/benchmarks/bench_read.py [--trials N] [--dir DIR [--reuse]]
+Usage: python tests/benchmarks/bench_read.py [--trials N] [--repeats R] [--dir DIR [--reuse]]
+(without --dir the files are written to a temporary directory, removed at the end)
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import resource
+import shutil
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -86,6 +90,7 @@ def main() -> None:
     parser.add_argument("--trials", type=int, default=1_000_000)
     parser.add_argument("--dir", type=Path, default=None)
     parser.add_argument("--reuse", action="store_true", help="keep the files of an earlier run")
+    parser.add_argument("--repeats", type=int, default=3, help="compare runs (median reported)")
     args = parser.parse_args()
     tmp = args.dir or Path(tempfile.mkdtemp(prefix="evalharness-bench-read-"))
     tmp.mkdir(parents=True, exist_ok=True)
@@ -101,16 +106,20 @@ def main() -> None:
         took = time.perf_counter() - start
         print(f"wrote 2 x {n} trials in {took:.0f} s ({a.stat().st_size >> 20} MiB each)")
 
-    start = time.perf_counter()
-    proc = subprocess.run(
-        [sys.executable, "-m", "evalharness", "compare", str(a), str(b), "--format", "json"],
-        capture_output=True,
-        text=True,
-    )
-    wall = time.perf_counter() - start
-    rss = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
-    if proc.returncode != 0:
-        sys.exit(f"compare failed: {proc.stderr}")
+    os.sync()  # the files written: their write-back does not compete with the reads below
+    walls = []
+    for _ in range(args.repeats):  # the median of several: the shared machine is noisy
+        start = time.perf_counter()
+        proc = subprocess.run(
+            [sys.executable, "-m", "evalharness", "compare", str(a), str(b), "--format", "json"],
+            capture_output=True,
+            text=True,
+        )
+        walls.append(time.perf_counter() - start)
+        if proc.returncode != 0:
+            sys.exit(f"compare failed: {proc.stderr}")
+    wall = statistics.median(walls)
+    rss = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024  # the largest child
 
     small = tmp / "small.mcap"
     m = parse_scenario(scenario_text(min(n, 100_000)), "bench.toml").n_trials
@@ -126,12 +135,18 @@ def main() -> None:
     print()
     print(f"| {n:,} trials per file | wall time | peak RSS |")
     print("|---|---|---|")
-    print(f"| `compare A B` (2 files, subprocess, incl. start-up) | {wall:.2f} s | {rss:.0f} MiB |")
+    spread = f"{min(walls):.2f}-{max(walls):.2f}"
+    print(
+        f"| `compare A B` (2 files, subprocess, incl. start-up; median of {len(walls)},"
+        f" {spread} s) | {wall:.2f} s | {rss:.0f} MiB |"
+    )
     print(f"| read one file, table path (records=False) | {table:.2f} s | |")
     print(
         f"| read one file, every message decoded (records=True, extrapolated) | {decoded:.1f} s | |"
     )
     print(f"\ntable path vs decoding: {decoded / table:.1f}x faster; goal: compare < 5 s, < 1.5 GB")
+    if args.dir is None:
+        shutil.rmtree(tmp)  # 1.4 GB of run files
 
 
 if __name__ == "__main__":
