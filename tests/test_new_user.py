@@ -10,6 +10,7 @@ import subprocess
 import sys
 import time
 import xml.etree.ElementTree as ET
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -102,7 +103,8 @@ def _interrupt_after(args, watch, cwd):
 def test_ctrl_c_during_a_study_exits_130_with_the_resume_hint(study, tmp_path, cli):
     for e in (1, 2):
         (tmp_path / f"ck_{e}.txt").write_text("not used by the policy")
-    common = ["--policy", f"{FAULTS}:Slow", "--policy-arg", "delay=0.02", *SMOKE, "--workers", "1"]
+    common = ["--policy", f"{FAULTS}:Slow", "--policy-arg", "delay=0.01", *SMOKE, "--workers", "1"]
+    common += ["--tasks", "reach-v3"]  # 4 trials a run: interrupted in the first, then resumed
     out = tmp_path / "study"
     if study == "sweep":
         args = [
@@ -390,13 +392,14 @@ def test_no_subcommand_crashes_on_bad_input(tmp_path, cli):
     from evalharness.cli import _COMMANDS
 
     assert set(rows) == set(_COMMANDS)  # every subcommand is in the sweep
-    for invocations in rows.values():
-        for args in invocations:
-            proc = cli(*args, cwd=tmp_path)
-            # every row is bad input: refused with exit 2 and one line, never run or crashed
-            assert proc.returncode == 2, (args, proc.returncode, proc.stdout, proc.stderr)
-            assert "Traceback" not in proc.stderr, (args, proc.stderr)
-            assert proc.stderr.strip().splitlines()[-1].startswith("error: "), args
+    every = [args for invocations in rows.values() for args in invocations]
+    with ThreadPoolExecutor(3) as pool:  # independent processes: both cores busy
+        procs = list(pool.map(lambda args: cli(*args, cwd=tmp_path), every))
+    for args, proc in zip(every, procs, strict=True):
+        # every row is bad input: refused with exit 2 and one line, never run or crashed
+        assert proc.returncode == 2, (args, proc.returncode, proc.stdout, proc.stderr)
+        assert "Traceback" not in proc.stderr, (args, proc.stderr)
+        assert proc.stderr.strip().splitlines()[-1].startswith("error: "), args
 
 
 def test_a_closed_pipe_is_not_read_as_gate_failed(tmp_path):

@@ -138,8 +138,10 @@ def test_reference_policy_is_identical_in_process_batched_and_remote(
         "-o", str(tmp_path / "svc.mcap"),
     )  # fmt: skip
     assert batched.returncode == 0, batched.stderr
+    # a batch waits (up to 200 ms, less once every open trial waits) for the other worker: on
+    # a loaded machine greedy batching alone may never see both workers' requests at once
     with Serve("--policy", "plugin:early_fusion", "--checkpoint", ckpt,
-               "--policy-arg", "geom_noise=0.01") as server:  # fmt: skip
+               "--policy-arg", "geom_noise=0.01", "--max-wait-ms", "200") as server:  # fmt: skip
         remote = cli(
             "run", "--policy", server.spec, "--suite", str(scenario), "--quiet",
             "--workers", "2", "-o", str(tmp_path / "remote.mcap"),

@@ -68,6 +68,11 @@ def test_sweep_end_to_end(tiny_checkpoints, tmp_path, cli):
 
 def _variance(cli, tmp_path, name, *extra):
     out = tmp_path / name
+    suite = tmp_path / "pick-place.toml"  # a short horizon: the noisy oracle often fails
+    suite.write_text(
+        'name = "pp"\nadapter = "metaworld"\nseed = 42\nepisodes = 2\ntrials = 1\n'
+        'horizon = 120\n[[tasks]]\nname = "pick-place-v3"\n'
+    )
     proc = cli(
         "variance",
         "--policy",
@@ -75,11 +80,7 @@ def _variance(cli, tmp_path, name, *extra):
         "--policy-arg",
         "noise_std=1.5",
         "--suite",
-        "metaworld-mt10",
-        "--tasks",
-        "pick-place-v3",
-        "--episodes",
-        "2",
+        str(suite),
         "--trials-per-episode",
         "1,3",
         "--repeats",
