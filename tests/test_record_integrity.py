@@ -303,3 +303,21 @@ def test_compressed_chunks_read_the_same(tmp_path):
     run = read_run(out)
     assert run.complete and run.damaged == 0
     pd.testing.assert_frame_equal(run.trials, read_run(good).trials)
+
+
+def test_fast_table_path_agrees_on_every_committed_run_file():
+    """The columnar path (keys joined from the table's codes) and message decoding give the same
+    frame on every committed run file: repeats (variance), stages, metrics, five suites."""
+    import subprocess
+
+    files = subprocess.run(
+        ["git", "ls-files", "-z", "*.mcap"], cwd=ROOT, capture_output=True, check=True
+    ).stdout.decode()
+    paths = [ROOT / p for p in files.split("\0") if p]
+    assert len(paths) >= 28
+    repeats = 0
+    for path in paths:
+        fast = read_run(path, records=False)  # (version 1 files: decoded either way)
+        pd.testing.assert_frame_equal(fast.trials, read_run(path).trials)
+        repeats += int(fast.trials["key"].str.contains("#").sum())
+    assert repeats > 0

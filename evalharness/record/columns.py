@@ -173,7 +173,7 @@ def _table_frame(meta: dict[str, Any], arrays: dict[str, np.ndarray]) -> tuple[p
         error[int(i)] = text
     ints = {name: arrays[name] for name in ("episode", "trial", "repeat", "scene_seed")}
     cols: dict[str, Any] = {
-        "key": keys(suite, task, ints["episode"], ints["trial"], ints["repeat"]),
+        "key": _table_keys(meta, arrays),
         "suite": suite,
         "task": task,
         **ints,
@@ -204,6 +204,41 @@ def keys(suite: Any, task: Any, episode: Any, trial: Any, repeat: Any) -> list[s
             suite, task, _tolist(episode), _tolist(trial), _tolist(repeat), strict=True
         )
     ]
+
+
+def _table_keys(meta: dict[str, Any], arrays: dict[str, np.ndarray]) -> list[str]:
+    """`keys` of a trial table, built from its codes: one "suite/task/" string per code pair and
+    one "episode/trial[#repeat]" string per distinct triple, then joined per trial (twice as
+    fast as formatting every key, which holds the GIL while a second file is read)."""
+    n_tasks = len(meta["tasks"])
+    prefixes = np.array([f"{s}/{t}/" for s in meta["suites"] for t in meta["tasks"]], dtype=object)
+    prefix = arrays["suite"].astype(np.int64) * n_tasks + arrays["task"].astype(np.int64)
+    parts = [arrays[name].astype(np.int64) for name in ("episode", "trial", "repeat")]
+    if any(len(p) and p.min() < 0 for p in parts):
+        raise ValueError("negative episode, trial or repeat")
+    widths = [int(p.max()) + 1 if len(p) else 1 for p in parts]
+    if float(widths[0]) * widths[1] * widths[2] >= 2.0**62:  # no mixed radix: format each key
+        return keys(
+            np.array(meta["suites"], dtype=object)[arrays["suite"]],
+            np.array(meta["tasks"], dtype=object)[arrays["task"]],
+            *parts,
+        )
+    combined = (parts[0] * widths[1] + parts[1]) * widths[2] + parts[2]
+    distinct, which = np.unique(combined, return_inverse=True)
+    tails = np.array(
+        [
+            f"{e}/{k}#{r}" if r else f"{e}/{k}"
+            for e, k, r in zip(
+                (distinct // (widths[1] * widths[2])).tolist(),
+                (distinct // widths[2] % widths[1]).tolist(),
+                (distinct % widths[2]).tolist(),
+                strict=True,
+            )
+        ],
+        dtype=object,
+    )
+    joined: list[str] = (prefixes[prefix] + tails[which.reshape(-1)]).tolist()
+    return joined
 
 
 def _tolist(values: Any) -> list[Any]:
