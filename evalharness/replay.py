@@ -28,15 +28,17 @@ import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from evalharness.errors import EvalHarnessError, RunFailed
-from evalharness.record.reader import Run, trial_key_string
-from evalharness.record.writer import RunWriter
 from evalharness.rollout import TrialRecord, run_trial
 from evalharness.scenarios import Trial, key_string, parse_scenario
+
+if TYPE_CHECKING:  # the reader and writer need pandas and mcap, which a runtime may lack
+    from evalharness.record.reader import Run
+    from evalharness.record.writer import RunWriter
 
 REPLAY_METADATA = "evalharness.replay"
 MISMATCH_EXIT = 4
@@ -139,6 +141,8 @@ def select(
     run: Run, plan: Mapping[str, Trial], keys: Sequence[str], failures: bool, every: bool
 ) -> list[dict[str, Any]]:
     """The recorded trials to replay, in the order of `plan` (`planned_trials(run)`)."""
+    from evalharness.record.reader import trial_key_string
+
     by_key = {trial_key_string(r): r for r in run.records}
     if every:
         chosen = list(by_key)
@@ -199,6 +203,8 @@ def check_policy(run: Run, identity: Mapping[str, Any]) -> list[str]:
 
 
 def compare_outcome(recorded: Mapping[str, Any], replayed: TrialRecord) -> list[Mismatch]:
+    from evalharness.record.reader import trial_key_string
+
     key = trial_key_string(recorded)
     now = replayed.to_json()
     return [
@@ -227,7 +233,8 @@ class _Recorder:
         return self.base_ns + step * 50_000_000  # 20 Hz when the env gives no time
 
     def reset(self, obs: Any) -> None:
-        if self.mujoco is not None:
+        if self.mujoco is not None:  # after the reset: an env may build a new simulator in it
+            self.mujoco = self.env.mujoco()
             self.t0 = float(self.mujoco[1].time)
         self.stages = dict.fromkeys(self.env.stage_names, False)
         t = self.now(0)
@@ -379,54 +386,62 @@ def replay(
     cameras: Sequence[str] = (),
     camera_size: int = 128,
     on_trial: Callable[[TrialRecord, list[Mismatch]], None] | None = None,
+    runtime: Any = None,
+    needs_images: bool = True,
+    token: str | None = None,
 ) -> ReplayResult:
     """Replay `chosen` (recorded trials of `run`, in `plan`: `planned_trials(run)`) with
-    `policy` on `suite`, writing `out`."""
-    adapter = run.info["suite"]["adapter"]
+    `policy` on `suite`, writing `out`. With `runtime` (an installed `evalharness.runtime`
+    Runtime: the suite's simulator lives in another interpreter), the trials run in a child of
+    that interpreter, `policy` is then the spec of a policy server ("remote:HOST:PORT", its
+    `token`) and the child streams every channel message back to be written here;
+    `needs_images` (the policy reads cameras) decides, as in `run`, whether the runtime's env
+    renders them."""
+    from evalharness.record.reader import trial_key_string
+    from evalharness.record.writer import RunWriter
+
     result = ReplayResult()
-    envs: dict[tuple[str, str], Any] = {}
-    base_ns = 0
     with RunWriter(out, info, run.scenario_text, run.manifest) as writer:
         channels = _Channels(writer, camera_size)
-        try:
-            for recorded in chosen:
-                key = trial_key_string(recorded)
-                trial = plan[key]
-                env_key = (trial.key.task, json.dumps(dict(trial.options), sort_keys=True))
-                if env_key not in envs:
-                    envs[env_key] = suite.make_env(trial.key.task, trial.options)
-                env = envs[env_key]
-                if cameras:
-                    _check_cameras(env, cameras)
-                recorder = _Recorder(channels, env, key, base_ns, cameras)
-                try:
-                    record = run_trial(trial, env, policy, adapter, observer=recorder)
-                finally:
-                    recorder.close()
-                end = max(recorder.last_ns, base_ns)
-                mismatches = compare_outcome(recorded, record)
-                verdict = (
-                    "reproduced"
-                    if not mismatches
-                    else "MISMATCH: "
-                    + "; ".join(
-                        f"{m.field} recorded {m.recorded!r}, replayed {m.replayed!r}"
-                        for m in mismatches
-                    )
+
+        def finish(recorded: Mapping[str, Any], record: TrialRecord, end: int) -> None:
+            key = trial_key_string(recorded)
+            mismatches = compare_outcome(recorded, record)
+            verdict = (
+                "reproduced"
+                if not mismatches
+                else "MISMATCH: "
+                + "; ".join(
+                    f"{m.field} recorded {m.recorded!r}, replayed {m.replayed!r}"
+                    for m in mismatches
                 )
-                channels.log(end, f"{key}: {record.status}, success={record.success}; {verdict}")
-                writer.write(record, log_time=end)
-                result.replayed.append(record)
-                result.mismatches += mismatches
-                if on_trial is not None:
-                    on_trial(record, mismatches)
-                base_ns = (math.ceil(end / 1e9) + 1) * 1_000_000_000
+            )
+            channels.log(end, f"{key}: {record.status}, success={record.success}; {verdict}")
+            writer.write(record, log_time=end)
+            result.replayed.append(record)
+            result.mismatches += mismatches
+            if on_trial is not None:
+                on_trial(record, mismatches)
+
+        trials = [plan[trial_key_string(recorded)] for recorded in chosen]
+        try:
+            if runtime is None:
+                adapter = run.info["suite"]["adapter"]
+                replay_trials(
+                    trials,
+                    suite,
+                    policy,
+                    adapter,
+                    channels,
+                    cameras,
+                    lambda i, record, end: finish(chosen[i], record, end),
+                )
+            else:
+                served = (policy, token)
+                _replay_in_runtime(
+                    runtime, run, trials, chosen, served, channels, cameras, needs_images, finish
+                )
         finally:
-            for env in envs.values():
-                try:
-                    env.close()
-                except Exception:
-                    pass
             writer.add_metadata(
                 REPLAY_METADATA,
                 {
@@ -436,6 +451,154 @@ def replay(
                 },
             )
     return result
+
+
+def replay_trials(
+    trials: Sequence[Trial],
+    suite: Any,
+    policy: Any,
+    adapter: str,
+    channels: _Channels,
+    cameras: Sequence[str],
+    on_record: Callable[[int, TrialRecord, int], None],
+) -> None:
+    """Run each trial through `rollout.run_trial` with a recorder writing to `channels` (one env
+    per task and options, kept for the run); `on_record(index, record, end_ns)` after each. The
+    timeline: each trial on simulation time, starting on the whole second after the last."""
+    envs: dict[tuple[str, str], Any] = {}
+    base_ns = 0
+    try:
+        for i, trial in enumerate(trials):
+            env_key = (trial.key.task, json.dumps(dict(trial.options), sort_keys=True))
+            if env_key not in envs:
+                envs[env_key] = suite.make_env(trial.key.task, trial.options)
+            env = envs[env_key]
+            if cameras:
+                _check_cameras(env, cameras)
+            key = key_string(trial.key, trial.repeat)
+            recorder = _Recorder(channels, env, key, base_ns, cameras)
+            try:
+                record = run_trial(trial, env, policy, adapter, observer=recorder)
+            finally:
+                recorder.close()
+            end = max(recorder.last_ns, base_ns)
+            on_record(i, record, end)
+            base_ns = (math.ceil(end / 1e9) + 1) * 1_000_000_000
+    finally:
+        for env in envs.values():
+            try:
+                env.close()
+            except Exception:
+                pass
+
+
+RUNTIME_ENTRY = "evalharness.replay:runtime_child"
+
+
+def _replay_in_runtime(
+    runtime: Any,
+    run: Run,
+    trials: Sequence[Trial],
+    chosen: Sequence[Mapping[str, Any]],
+    served: tuple[str, str | None],
+    channels: _Channels,
+    cameras: Sequence[str],
+    needs_images: bool,
+    finish: Callable[[Mapping[str, Any], TrialRecord, int], None],
+) -> None:
+    """The trials in a child of the runtime's interpreter (it loads this evalharness), which
+    sends back ("message", topic, schema, t, data) for every channel message, ("trial", index,
+    record, end_ns) after each trial, ("error", text) or ("done",): a local pipe between two of
+    our own processes."""
+    import multiprocessing as mp
+
+    from evalharness.executors.runtime_worker import RuntimeProcess
+
+    ours, theirs = mp.Pipe()
+    spec = {
+        "adapter": run.info["suite"]["adapter"],
+        "policy": served[0],
+        "token": served[1],
+        "cameras": list(cameras),
+        "camera_size": channels.size,
+        "needs_images": needs_images,
+    }
+    child = RuntimeProcess(runtime, theirs, spec, entry=RUNTIME_ENTRY)
+    child.start()
+    theirs.close()
+    try:
+        ours.send(list(trials))
+        while True:
+            try:
+                message = ours.recv()
+            except EOFError:
+                child.join(10)
+                raise EvalHarnessError(
+                    f"the {runtime.spec.name} runtime's replay process died (exit code"
+                    f" {child.exitcode}); its output is above"
+                ) from None
+            kind = message[0]
+            if kind == "message":
+                channels.message(*message[1:])
+            elif kind == "trial":
+                _, index, record, end = message
+                finish(chosen[index], record, end)
+            elif kind == "error":
+                raise EvalHarnessError(message[1])
+            else:
+                break
+    finally:
+        ours.close()
+        child.join(30)
+        child.kill()
+        child.join()
+
+
+class _Forward(_Channels):
+    """`_Channels` in a runtime's child: every message goes back to the parent."""
+
+    def __init__(self, conn: Any, size: int) -> None:
+        self.conn, self.size = conn, size
+
+    def message(self, topic: str, schema: str, t: int, data: Mapping[str, Any]) -> None:
+        self.conn.send(("message", topic, schema, t, dict(data)))
+
+
+def runtime_child(fd: int) -> None:
+    """The replay loop in a runtime's interpreter (see `_replay_in_runtime`)."""
+    import sys
+    from multiprocessing.connection import Connection
+
+    from evalharness.policies.loader import build_policy, close_quietly
+    from evalharness.suites import load_adapter
+
+    spec = json.loads(sys.stdin.read())
+    conn = Connection(fd)
+    trials = conn.recv()
+    policy = None
+    try:
+        suite = load_adapter(spec["adapter"])
+        skip = getattr(suite, "without_cameras", None)
+        if not spec["needs_images"] and callable(skip):
+            skip()  # as the run's workers did: the policy's observations are the recorded ones
+        policy = build_policy(spec["policy"], None, {}, spec["token"])
+        channels = _Forward(conn, spec["camera_size"])
+        replay_trials(
+            trials,
+            suite,
+            policy,
+            spec["adapter"],
+            channels,
+            spec["cameras"],
+            lambda i, record, end: conn.send(("trial", i, record, end)),
+        )
+        conn.send(("done",))
+    except EvalHarnessError as exc:
+        conn.send(("error", str(exc)))
+    finally:
+        if policy is not None:
+            close_quietly(policy)
+        conn.close()
 
 
 def _check_cameras(env: Any, cameras: Sequence[str]) -> None:

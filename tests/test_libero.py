@@ -128,8 +128,50 @@ def test_every_suite_is_deterministic_across_workers_order_and_history(runtime, 
     assert run.info["versions"]["robosuite"] == "1.4.0"
     assert run.info["versions"]["hf-libero"] == "0.1.4"
     assert not (home / ".libero").exists()  # LIBERO's config stays inside the runtime
-    proc = run_cli("replay", str(out), "--all", "-o", str(tmp_path / "replay.mcap"))
-    assert proc.returncode == 2 and "not supported yet" in proc.stderr, proc.stderr
+
+
+def test_committed_libero_trials_replay_with_poses_and_cameras(runtime, tmp_path):
+    """`replay` of a failed trial of a committed LIBERO-Object run (the oracle, noise 0.1;
+    the same task's episode 2 succeeded, so the failure is the scene's, not the task's): it runs in the runtime's interpreter, the policy served from this
+    one, and reproduces its recorded outcome; the replay file has the per-step channels, the
+    poses of the end effector and the objects, and JPEG frames of a LIBERO camera."""
+    import base64
+    import io
+
+    from mcap.reader import make_reader
+    from PIL import Image
+
+    committed = ROOT / "reports" / "libero-oracle" / "libero-object-noise0.1.mcap"
+    task = "pick_up_the_cream_cheese_and_place_it_in_the_basket"
+    keys = [f"libero-object/{task}/0/0", f"libero-object/{task}/2/0"]
+    recorded = read_run(committed).trials.set_index("key").loc[keys]
+    assert list(recorded["success"]) == [False, True]
+    out = tmp_path / "libero-replay.mcap"
+    proc = run_cli(
+        "replay", str(committed), "--trial", keys[0], "-o", str(out),
+        "--cameras", "agentview", "--camera-size", "32",
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    assert "replayed 1 trials: all reproduced" in proc.stdout
+    recorded = recorded.loc[keys[:1]]
+    replayed = read_run(out).trials.set_index("key").loc[keys[:1]]
+    for name in ("status", "success", "steps", "stage.approach", "stage.grasped", "stage.lifted"):
+        assert list(replayed[name]) == list(recorded[name]), name
+    topics: dict[str, list] = {}
+    with open(out, "rb") as fh:
+        for schema, channel, message in make_reader(fh).iter_messages():
+            topics.setdefault(channel.topic, []).append((message.log_time, schema.name, message))
+    steps = int(recorded["steps"].sum())
+    assert len(topics["/replay/action"]) == steps
+    assert len(topics["/replay/camera/agentview"]) == steps + 1  # the reset frame, then a step's
+    frames = json.loads(topics["/replay/tf"][0][2].data)["transforms"]
+    assert {"robot0_eef", "cream_cheese_1", "basket_1"} <= {f["child_frame_id"] for f in frames}
+    times = [t for t, _, _ in topics["/replay/action"][:3]]
+    assert times[1] - times[0] == times[2] - times[1] == 50_000_000  # 20 Hz control, sim time
+    _, schema, message = topics["/replay/camera/agentview"][0]
+    image = json.loads(message.data)
+    assert schema == "foxglove.CompressedImage" and image["format"] == "jpeg"
+    assert Image.open(io.BytesIO(base64.b64decode(image["data"]))).size == (32, 32)
 
 
 def test_task_table_and_initial_states_match_the_installed_libero(runtime):

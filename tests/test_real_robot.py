@@ -392,7 +392,9 @@ def test_import_reads_spreadsheet_csv_and_refuses_short_rows(tmp_path):
     proc = run_cli(
         "report", str(out / "gr00t.mcap"), str(out / "early_fusion.mcap"), "-o", str(page)
     )
-    assert proc.returncode == 0 and "does not support real-robot trials" in page.read_text()
+    assert proc.returncode == 0 and "real-robot trials cannot be replayed" in page.read_text()
+    proc = run_cli("replay", str(out / "gr00t.mcap"), "--failures", "-o", str(tmp_path / "r.mcap"))
+    assert proc.returncode == 2 and "holds real-robot trials" in proc.stderr, proc.stderr
     for bad, message in (
         ("gr00t,bottle,0", ":2: 8 columns expected"),
         ("gr00t,bottle,0,0,,,ok,", ":2: success must be"),

@@ -112,12 +112,16 @@ def replay(
     if run.damaged:
         click.echo(f"warning: {run_file}: {run.state()}", err=True)
     adapter = run.info["suite"]["adapter"]
-    if adapter_runtime(adapter) is not None:
+    if adapter == "manual":
         raise EvalHarnessError(
-            f"replay of {adapter} trials is not supported yet: they run in the"
-            f" {adapter_runtime(adapter)} runtime's interpreter, and replay records the steps"
-            " in this one"
+            f"{run_file} holds real-robot trials (recorded by an operator): there is no simulator"
+            " to replay them in"
         )
+    runtime = None
+    if adapter_runtime(adapter) is not None:  # e.g. LIBERO: the simulator in its own Python
+        from evalharness.runtime import get_runtime
+
+        runtime = get_runtime(str(adapter_runtime(adapter))).require(f"replay of {adapter}")
     plan = planned_trials(run)  # the scenario rebuilds the recorded trial set, before any work
     chosen = select(run, plan, keys, failures, every)
     if not chosen:
@@ -143,12 +147,27 @@ def replay(
             )
         identity = policy_identity(recorded["spec"], ckpt, recorded.get("args"))
         policy = None
+    service = None
+    served: tuple[str, str | None] | None = None
     try:
         for warning in check_policy(run, identity):
             click.echo(f"warning: {warning}", err=True)
-        if policy is None:
+        if runtime is not None:  # the policy stays here, served to the runtime's replay process
+            from evalharness.runner import _reads_images
+            from evalharness.service.local import TOKEN_ENV, start_local_service
+
+            if policy is not None:
+                served = (str(policy_spec), os.environ.get(TOKEN_ENV))
+            else:
+                service = start_local_service(
+                    recorded["spec"], ckpt, recorded.get("args") or {}, 16, 0.0
+                )
+                service.wait_ready()
+                served = (service.spec, service.token)
+            needs_images = policy_spec is not None or _reads_images(recorded["spec"])
+        elif policy is None:
             policy = build_policy(recorded["spec"], ckpt, recorded.get("args"))
-        suite = load_adapter(run.info["suite"]["adapter"])
+        suite = None if runtime is not None else load_adapter(run.info["suite"]["adapter"])
         ensure_dir(out.parent)
         info = {
             **run.info,
@@ -175,12 +194,40 @@ def replay(
             for m in mismatches:
                 click.echo(f"  {m.field}: recorded {m.recorded!r}, replayed {m.replayed!r}")
 
-        result = do_replay(
-            run, plan, chosen, policy, suite, out, info, camera_names, camera_size, on_trial=report
-        )
+        if served is not None:
+            result = do_replay(
+                run,
+                plan,
+                chosen,
+                served[0],
+                suite,
+                out,
+                info,
+                camera_names,
+                camera_size,
+                on_trial=report,
+                runtime=runtime,
+                needs_images=needs_images,
+                token=served[1],
+            )
+        else:
+            result = do_replay(
+                run,
+                plan,
+                chosen,
+                policy,
+                suite,
+                out,
+                info,
+                camera_names,
+                camera_size,
+                on_trial=report,
+            )
     finally:
         if policy is not None:
             close_quietly(policy)
+        if service is not None:
+            service.stop()
     n = len(result.replayed)
     if result.mismatches:
         bad = len({m.key for m in result.mismatches})

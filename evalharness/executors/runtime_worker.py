@@ -31,9 +31,10 @@ spec = importlib.util.spec_from_file_location(
 module = importlib.util.module_from_spec(spec)
 sys.modules["evalharness"] = module
 spec.loader.exec_module(module)
-from evalharness.executors.runtime_worker import child_main
-child_main(int(sys.argv[2]))
+module, _, function = sys.argv[3].partition(":")
+getattr(importlib.import_module(module), function)(int(sys.argv[2]))
 """
+CHILD_MAIN = "evalharness.executors.runtime_worker:child_main"
 
 
 def child_main(fd: int) -> None:
@@ -47,8 +48,10 @@ class RuntimeProcess:
     """A worker in the runtime's interpreter, with the interface of multiprocessing.Process
     that the executor uses (start, is_alive, kill, join, exitcode, sentinel)."""
 
-    def __init__(self, runtime: Any, conn: Connection, spec: Any) -> None:
-        self.runtime, self.conn, self.spec = runtime, conn, spec
+    def __init__(self, runtime: Any, conn: Connection, spec: Any, entry: str = CHILD_MAIN) -> None:
+        """spec: a dataclass or a dict, sent as JSON on stdin; entry: "module:function" that the
+        child runs with the file descriptor of its end of `conn`."""
+        self.runtime, self.conn, self.spec, self.entry = runtime, conn, spec, entry
         self.popen: subprocess.Popen[bytes] | None = None
         self.sentinel = -1
 
@@ -62,14 +65,15 @@ class RuntimeProcess:
         fd = self.conn.fileno()
         package = str(Path(evalharness.__file__).resolve().parent)
         self.popen = subprocess.Popen(
-            [str(self.runtime.python), "-I", "-c", BOOT, package, str(fd)],
+            [str(self.runtime.python), "-I", "-c", BOOT, package, str(fd), self.entry],
             stdin=subprocess.PIPE,
             pass_fds=(fd,),
             env=self.runtime.environ(),
         )
         assert self.popen.stdin is not None
         try:
-            self.popen.stdin.write(json.dumps(dataclasses.asdict(self.spec)).encode())
+            spec = self.spec if isinstance(self.spec, dict) else dataclasses.asdict(self.spec)
+            self.popen.stdin.write(json.dumps(spec).encode())
             self.popen.stdin.close()
         except BrokenPipeError:
             self.popen.wait()

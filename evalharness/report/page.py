@@ -239,7 +239,6 @@ def _image(path: Path, alt: str) -> str:
 
 def _failed(run: Run) -> str:
     from evalharness.runner import error_groups, format_error_groups
-    from evalharness.suites import adapter_runtime
 
     frame = run.trials
     parts = []
@@ -251,9 +250,8 @@ def _failed(run: Run) -> str:
     failed = frame[(frame["status"] == "ok") & (~frame["success"].astype(bool))]["key"].tolist()
     path = shlex.quote(str(run.path))
     adapter = run.info["suite"]["adapter"]
-    if failed and (adapter == "manual" or adapter_runtime(adapter) is not None):
-        why = "real-robot trials" if adapter == "manual" else f"{adapter} trials (its runtime)"
-        parts.append(f"<p>{len(failed)} failed trial(s); `replay` does not support {why}.</p>")
+    if failed and adapter == "manual":
+        parts.append(f"<p>{len(failed)} failed trial(s); real-robot trials cannot be replayed.</p>")
     elif failed:
         commands = [
             f"evalharness replay {path} --trial {shlex.quote(k)} -o"

@@ -266,6 +266,23 @@ class LiberoTaskEnv:
             }
         return StepResult(obs, bool(done), stages)
 
+    def mujoco(self) -> tuple[Any, Any]:
+        """The MuJoCo model and data (read-only use: replay renders cameras and reads time)."""
+        inner = self._env.env
+        return inner.sim.model._model, inner.sim.data._data
+
+    def poses(self, obs: Mapping[str, Any]) -> dict[str, tuple[Any, Any]]:
+        """The end effector (robosuite's x y z w quaternion) and every object of the task, from
+        the simulator (MuJoCo's w x y z body quaternions, reordered)."""
+        out = {
+            "robot0_eef": (np.asarray(obs["robot0_eef_pos"]), np.asarray(obs["robot0_eef_quat"]))
+        }
+        _, data = self.mujoco()
+        for name, body in self._env.env.obj_body_id.items():
+            w, x, y, z = (float(v) for v in data.xquat[body])
+            out[name] = (np.array(data.xpos[body]), np.array([x, y, z, w]))
+        return out
+
     def metrics(self) -> dict[str, float]:
         if self.target is None:
             return {}
