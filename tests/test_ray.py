@@ -69,9 +69,15 @@ class Cluster:
     COMMON = ("--num-cpus=1", "--object-store-memory=80000000", "--disable-usage-stats")
 
     def __init__(self) -> None:
-        self.port = free_port()
+        self.port, self.client_port = free_port(), free_port()
         self.address = f"127.0.0.1:{self.port}"
-        self.head = self._start("--head", f"--port={self.port}", "--include-dashboard=false")
+        self.client_address = f"ray://127.0.0.1:{self.client_port}"  # Ray Client
+        self.head = self._start(
+            "--head",
+            f"--port={self.port}",
+            f"--ray-client-server-port={self.client_port}",
+            "--include-dashboard=false",
+        )
         self.wait_for_cpus(1)
         self.node: subprocess.Popen | None = None
         self.add_node()
@@ -299,6 +305,22 @@ def test_sweep_and_variance_on_ray_give_the_local_run_files(cluster, tmp_path, t
         assert remote[key] == local[key]
 
 
+def test_a_ray_client_address_gives_the_local_outcomes(cluster, tmp_path):
+    """--ray-address ray://HOST:PORT (Ray Client, the head's client server): the same outcomes
+    as the local executor (Ray Client hands back new ref objects for the same ids)."""
+    sc = str(scenario(tmp_path))
+    policy = ["--policy", "plugin:oracle", "--policy-arg", "noise_std=0.5"]
+    local, remote = tmp_path / "local.mcap", tmp_path / "client.mcap"
+    assert run(*policy, "--suite", sc, "--workers", "2", "-o", str(local)).returncode == 0
+    proc = run(
+        *policy, "--suite", sc, "--workers", "2", "-o", str(remote),
+        "--executor", "ray", "--ray-address", cluster.client_address,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    assert outcomes(remote) == outcomes(local)
+    assert read_run(remote).execution[-1]["executor"] == "ray"
+
+
 def test_a_trial_that_kills_its_worker_is_an_error_after_bounded_attempts(cluster, tmp_path):
     out = tmp_path / "segv.mcap"
     proc = run(
@@ -407,6 +429,8 @@ def test_the_policy_service_as_a_ray_actor(cluster, tmp_path, tiny_checkpoints):
     assert outcomes(served) == outcomes(local)
     info = read_run(served).info
     assert info["service"]["mode"] == "policy-service"
+    # the service holds one of the cluster's 2 CPUs: one simulator worker, not a pending second
+    assert read_run(served).execution[-1]["workers"] == 1
     assert (
         info["policy"]["checkpoint_digest"] == read_run(local).info["policy"]["checkpoint_digest"]
     )

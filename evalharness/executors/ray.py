@@ -17,6 +17,7 @@ process) writes the run file exactly as with the local executor.
 
 from __future__ import annotations
 
+import atexit
 import dataclasses
 import os
 import signal
@@ -69,19 +70,20 @@ def _check_reachable(address: str, timeout: float = 5.0) -> None:
         ) from None
 
 
-def _local_cluster_runs() -> bool:
-    """Whether a Ray cluster runs on this machine. Ray's own lookup (`address="auto"`, and a bare
-    `ray.init()`) trusts /tmp/ray/ray_current_cluster, which a cluster that was killed rather
-    than `ray stop`ped leaves behind: then it tries to join a dead address (and, with token
-    authentication, fails for want of that dead cluster's token) instead of starting one."""
+def _local_cluster_runs() -> bool | None:
+    """Whether a Ray cluster runs on this machine (None: cannot tell). Ray's own lookup
+    (`address="auto"`, and a bare `ray.init()`) trusts /tmp/ray/ray_current_cluster, which a
+    cluster that was killed rather than `ray stop`ped leaves behind: then it tries to join a
+    dead address (and, with token authentication, fails for want of that dead cluster's token)
+    instead of starting one."""
     try:
         from ray._private import services
 
         if services.find_gcs_addresses():
             return True
         address = services.find_bootstrap_address(None)
-    except Exception:  # Ray's internals moved: let Ray decide as before
-        return True
+    except Exception:  # Ray's internals moved: let Ray try to join, then start one
+        return None
     if not address:
         return False
     try:
@@ -234,6 +236,7 @@ def start_ray_service(
 
     ray = executor.connect()
     token = secrets.token_urlsafe(32)
+    executor.reserved_cpus += 1  # the service's CPU: not one for a simulator worker
     remote = ray.remote(num_cpus=1, num_gpus=gpus, max_restarts=0)(PolicyServiceActor)
     service = RayService(
         ray, remote.remote(policy, checkpoint, dict(args), token, max_batch, max_wait_ms), token
@@ -265,6 +268,7 @@ class RayExecutor:
     ) -> None:
         self.spec = spec
         self.requested = workers
+        self.reserved_cpus = 0.0  # CPUs of the cluster held by other actors of the run
         self.trial_timeout = trial_timeout
         self.address = address
         self.cpus = cpus_per_worker
@@ -272,7 +276,6 @@ class RayExecutor:
         self.reruns = 0  # trials run again after their actor was lost
         self.workers = 0
         self._ray: Any = None
-        self._started_ray = False
         self._actors: list[_Actor] = []
         self.startup_s = 0.0
 
@@ -302,11 +305,19 @@ class RayExecutor:
             try:
                 if address:
                     ray.init(address=address, **kwargs)
-                elif _local_cluster_runs():  # join the cluster running on this machine
-                    ray.init(address="auto", **kwargs)
-                else:  # start one for this run (Ray makes its token if there is none)
-                    ray.init(address="local", **kwargs)
-                    self._started_ray = True
+                else:
+                    runs = _local_cluster_runs()
+                    joined = False
+                    if runs is not False:  # join the cluster running on this machine
+                        try:
+                            ray.init(address="auto", **kwargs)
+                            joined = True
+                        except ConnectionError:
+                            if runs:
+                                raise
+                    if not joined:  # start one (Ray makes its token if there is none), kept
+                        ray.init(address="local", **kwargs)  # for this process's later runs
+                        atexit.register(ray.shutdown)
             except Exception as exc:
                 where = f"the Ray cluster at {address}" if address else "a local Ray cluster"
                 cause = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
@@ -331,7 +342,7 @@ class RayExecutor:
         begin = time.monotonic()
         ray = self._connect()
         cpus = float(ray.cluster_resources().get("CPU", 1.0))
-        self.workers = self.requested or max(1, int(cpus // self.cpus))
+        self.workers = self.requested or max(1, int((cpus - self.reserved_cpus) // self.cpus))
         self._actors = [self._new_actor() for _ in range(max(1, min(self.workers, n_trials)))]
         self.startup_s = time.monotonic() - begin
 
@@ -344,10 +355,7 @@ class RayExecutor:
             except Exception:
                 pass
         self._actors = []
-        if self._started_ray:
-            self._ray.shutdown()
-            self._started_ray = False
-        self._ray = None
+        self._ray = None  # a cluster this process started stays up for its next run (a study)
 
     def execution_info(self) -> dict[str, Any]:
         """What to record in the run file about this execution."""
@@ -393,12 +401,12 @@ class RayExecutor:
                 for ref in done:
                     actor = refs[ref]
                     progress = time.monotonic()
-                    if ref is actor.ready_ref:
+                    if ref == actor.ready_ref:
                         self._became_ready(actor)
                         continue
-                    # by identity: when several of an actor's trials are done, ray.wait may
-                    # return a later one first
-                    index = next(i for i, (r, _) in enumerate(actor.inflight) if r is ref)
+                    # by object id (Ray Client returns new ref objects): when several of an
+                    # actor's trials are done, ray.wait may return a later one first
+                    index = next(i for i, (r, _) in enumerate(actor.inflight) if r == ref)
                     try:
                         record = self._result(ref, actor.inflight[index][1])
                     except errors.RayError:  # the actor, its worker or its node is gone
