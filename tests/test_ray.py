@@ -157,9 +157,9 @@ def run(*args: str, env: dict | None = None) -> subprocess.CompletedProcess[str]
 
 def test_without_an_address_a_local_cluster_is_started_for_the_run(tmp_path):
     """No --ray-address, no $RAY_ADDRESS, no token, and /tmp/ray naming a cluster that was
-    killed (as `kill -9` or a crash leaves it): the run starts a Ray cluster of its own (Ray
-    makes the token), runs every trial and stops that cluster. Runs before the module's
-    cluster exists, so that no other Ray runs on the machine."""
+    killed (as `kill -9` or a crash leaves it): a study starts one Ray cluster of its own (Ray
+    makes the token), keeps it for all its runs, runs every trial and stops it at exit. Runs
+    before the module's cluster exists, so that no other Ray runs on the machine."""
     import psutil
 
     ray_tmp = Path(tempfile.mkdtemp(prefix="ehray", dir="/tmp"))  # short: Ray's socket paths
@@ -169,38 +169,28 @@ def test_without_an_address_a_local_cluster_is_started_for_the_run(tmp_path):
     home.mkdir()
     env = {k: v for k, v in os.environ.items() if not k.startswith("RAY_")}
     env |= {"HOME": str(home), "RAY_TMPDIR": str(ray_tmp), "RAY_USAGE_STATS_ENABLED": "0"}
-    out = tmp_path / "local-ray.mcap"
+    out = tmp_path / "study"
     proc = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "evalharness",
-            "run",
-            "--policy",
-            "plugin:oracle",
-            "--quiet",
-            "--suite",
-            str(scenario(tmp_path, episodes=1)),
-            "--executor",
-            "ray",
-            "-o",
-            str(out),
-        ],
+        [sys.executable, "-m", "evalharness", "variance", "--policy", "plugin:oracle",
+         "--suite", str(scenario(tmp_path, episodes=1)), "--trials-per-episode", "1",
+         "--repeats", "2", "--executor", "ray", "--out-dir", str(out), "--quiet"],
         capture_output=True,
         text=True,
         timeout=600,
         env=env,
-    )
+    )  # fmt: skip
     assert proc.returncode == 0, proc.stderr
-    run_file = read_run(out)
-    assert run_file.complete and len(run_file.trials) == 4
-    assert run_file.execution[-1]["executor"] == "ray"
+    for repeat in (0, 1):
+        run_file = read_run(out / f"tpe1_repeat{repeat}.mcap")
+        assert run_file.complete and len(run_file.trials) == 2
+        assert run_file.execution[-1]["executor"] == "ray"
     assert (home / ".ray" / "auth_token").exists()
+    assert len(list((ray_tmp / "ray").glob("session_2*"))) == 1  # one cluster for both runs
     deadline = time.monotonic() + 30
     while any(
         str(ray_tmp) in " ".join(p.info["cmdline"] or []) for p in psutil.process_iter(["cmdline"])
     ):
-        assert time.monotonic() < deadline, "the run's Ray cluster outlived the run"
+        assert time.monotonic() < deadline, "the study's Ray cluster outlived it"
         time.sleep(0.5)
     shutil.rmtree(ray_tmp, ignore_errors=True)
 
