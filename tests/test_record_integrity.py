@@ -255,6 +255,13 @@ def test_a_damaged_step_chunk_of_a_replay_file_loses_no_trial(tmp_path, cli):
     assert "unreadable" in (run.problem or "")
     checked = cli("inspect", "--check", "--json", str(bad))  # --check holds in every mode
     assert checked.returncode == 2 and '"damaged": 0' in checked.stdout
+    shown = cli("inspect", str(bad))
+    assert "every trial recoverable" in shown.stdout
+    copy = tmp_path / "copy.mcap"
+    repaired = cli("inspect", str(bad), "--repair", str(copy))
+    assert repaired.returncode == 0 and "kept 1 trials" in repaired.stdout
+    assert "not its per-step channels" in repaired.stdout  # said, not silently dropped
+    assert read_run(copy).complete
 
 
 def test_unclosed_file_with_a_damaged_length_field_resyncs_to_the_next_chunk(tmp_path):
@@ -321,3 +328,27 @@ def test_fast_table_path_agrees_on_every_committed_run_file():
         pd.testing.assert_frame_equal(fast.trials, read_run(path).trials)
         repeats += int(fast.trials["key"].str.contains("#").sum())
     assert repeats > 0
+
+
+def test_resume_on_a_repaired_copy_runs_the_lost_trial_again(tmp_path, cli):
+    """A real run with one damaged chunk: `--repair` keeps the intact trials, and `run --resume`
+    on the copy (the command `inspect` prints) records the lost one again, with the outcome of
+    the undamaged file."""
+    scenario = tmp_path / "eight.toml"
+    scenario.write_text(TWENTY.replace("episodes = 5", "episodes = 2"))
+    good = tmp_path / "good.mcap"
+    args = ["run", "--policy", "plugin:oracle", "--policy-arg", "noise_std=0.5"]
+    args += ["--suite", str(scenario), "--quiet", "--workers", "1"]
+    assert cli(*args, "-o", str(good)).returncode == 0
+    offset, length = chunk_offsets(good)[3]
+    bad = damage(good, offset + length - 20, tmp_path / "bad.mcap")
+    copy = tmp_path / "fixed" / "copy.mcap"
+    repaired = cli("inspect", str(bad), "--repair", str(copy))
+    assert repaired.returncode == 0 and "kept 7 trials, lost 1 (unreadable)" in repaired.stdout
+    assert "--resume" in repaired.stdout
+    resumed = cli(*args, "-o", str(copy), "--resume")
+    assert resumed.returncode == 0, resumed.stderr
+    fixed, original = read_run(copy), read_run(good)
+    assert fixed.complete and fixed.missing == 0
+    columns = ["key", "status", "success", "steps", "scene_seed", "noise_seed"]
+    pd.testing.assert_frame_equal(fixed.trials[columns], original.trials[columns])

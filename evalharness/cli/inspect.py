@@ -46,6 +46,11 @@ def inspect_cmd(path: Path, as_json: bool, repair: Path | None, check: bool) -> 
         copy_run(run, repair).close()
         lost = f", lost {run.damaged} (unreadable)" if run.damaged else ""
         click.echo(f"wrote {repair}: kept {len(run.records)} trials{lost} from {path}")
+        if "replay" in run.info:
+            click.echo(
+                "note: a replay file: the copy holds its trials, not its per-step channels"
+                " (/replay/...); replay the trials again for those"
+            )
         if run.missing:
             click.echo(
                 f"{run.missing} planned trials are not in the copy:"
@@ -76,7 +81,7 @@ def inspect_cmd(path: Path, as_json: bool, repair: Path | None, check: bool) -> 
     if run.damaged:
         hint = f" (`--repair OUT` writes a valid copy of the {len(run.records)} readable trials)"
     elif not run.complete:
-        hint = " (all recoverable; `--repair OUT` writes a valid copy)"
+        hint = " (every trial recoverable; `--repair OUT` writes a valid copy)"
     elif run.missing and run.sequential is None:
         hint = " (rerun the command with --resume to record the missing ones)"
     lines = [
