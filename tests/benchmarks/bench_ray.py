@@ -12,10 +12,13 @@ Usage: python tests/benchmarks/bench_ray.py [--episodes N] [--repeats R]
 from __future__ import annotations
 
 import argparse
+import shutil
 import statistics
 import tempfile
 import time
 from pathlib import Path
+
+import psutil
 
 from evalharness.runner import RunConfig, execute, prepare
 from evalharness.scenarios import load_scenario
@@ -49,23 +52,51 @@ def main() -> None:
     args = parser.parse_args()
     import ray
 
-    begin = time.perf_counter()
-    # a new cluster of this machine, whatever a killed one left in /tmp/ray
-    ray.init(address="local", include_dashboard=False, log_to_driver=False, logging_level="ERROR")
-    cluster_start = time.perf_counter() - begin
+    def start_cluster() -> float:
+        # a new cluster of this machine, whatever a killed one left in /tmp/ray
+        begin = time.perf_counter()
+        ray.init(
+            address="local", include_dashboard=False, log_to_driver=False, logging_level="ERROR"
+        )
+        return time.perf_counter() - begin
+
+    def stop_cluster() -> None:
+        # up only for the Ray runs: an idle cluster's processes would slow the local baseline
+        ray.shutdown()
+        deadline = time.monotonic() + 30
+        while ray_children() and time.monotonic() < deadline:
+            time.sleep(0.2)
+
+    def ray_children() -> list[psutil.Process]:
+        out = []
+        for child in psutil.Process().children(recursive=True):
+            try:
+                if "ray" in " ".join(child.cmdline()):
+                    out.append(child)
+            except psutil.Error:
+                pass
+        return out
+
     tmp = Path(tempfile.mkdtemp(prefix="evalharness-bench-ray-"))
     results: dict[tuple[str, int], list[tuple[float, float]]] = {}
+    starts: list[float] = []
     for r in range(args.repeats):  # interleaved, so that machine noise hits every column
         for workers in (1, 2):
             for executor in ("local", "ray"):
+                if executor == "ray":
+                    starts.append(start_cluster())
                 out = tmp / f"{executor}-{workers}-{r}.mcap"
                 results.setdefault((executor, workers), []).append(
                     measure(executor, workers, args.episodes, out)
                 )
-    ray.shutdown()
+                if executor == "ray":
+                    stop_cluster()
+    cluster_start = statistics.median(starts)
+    shutil.rmtree(tmp, ignore_errors=True)
     n = 4 * args.episodes
     print(f"\n{n} Meta-World trials per run, medians of {args.repeats} interleaved repeats;")
-    print(f"starting the local Ray cluster (once, not in the table): {cluster_start:.1f} s\n")
+    print(f"starting the local Ray cluster (median, not in the table): {cluster_start:.1f} s;")
+    print("the cluster runs only during the Ray runs\n")
     print("| executor | workers | start-up to first trial | trials/s once started | vs local |")
     print("|---|---|---|---|---|")
     for workers in (1, 2):
