@@ -426,7 +426,10 @@ def test_the_policy_service_as_a_ray_actor(cluster, tmp_path, tiny_checkpoints):
     )
 
 
-def test_sigterm_and_resume_on_ray_as_locally(cluster, tmp_path):
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT], ids=["sigterm", "ctrl-c"])
+def test_sigterm_and_resume_on_ray_as_locally(cluster, tmp_path, sig):
+    """SIGTERM (what a scheduler sends; Ray must not take it over) or Ctrl-C's SIGINT: exit
+    130, a valid file and the resume command, which completes the run on the cluster."""
     sc = str(scenario(tmp_path, episodes=2, horizon=100))
     out = tmp_path / "interrupted.mcap"
     args = [
@@ -451,7 +454,7 @@ def test_sigterm_and_resume_on_ray_as_locally(cluster, tmp_path):
         env={**os.environ, **ENV},
     )
     _wait_for_trials(child, out, 2)
-    child.send_signal(signal.SIGTERM)  # what a scheduler sends; Ray must not take it over
+    child.send_signal(sig)
     _, stderr = child.communicate(timeout=120)
     assert child.returncode == 130, stderr
     assert "--resume" in stderr and "Traceback" not in stderr
