@@ -227,10 +227,23 @@ def test_trial_schema_passes_the_viewer_parser_rules():
 
 
 def test_v2_messages_validate_against_their_schema(tmp_path):
+    """Every message of a v2 run file, and every channel of the committed replay file, is valid
+    under the JSON schema its channel declares (types included, by jsonschema)."""
+    import jsonschema
+
     path = twenty(tmp_path / "t.mcap")
     with open(path, "rb") as fh:
         messages = [json.loads(m.data) for _, _, m in make_reader(fh).iter_messages()]
     assert len(messages) == 20
+    replay = ROOT / "reports" / "replay-early-fusion" / "epoch_20-button-press-0-1.mcap"
+    checked: set[str] = set()
+    for p in (path, replay):
+        with open(p, "rb") as fh:
+            for schema, _, message in make_reader(fh).iter_messages():
+                jsonschema.validate(json.loads(message.data), json.loads(schema.data))
+                checked.add(schema.name)
+    assert {"evalharness.trial", "foxglove.FrameTransforms", "foxglove.Log"} <= checked
+    assert {"evalharness.Values", "evalharness.Stages", "foxglove.CompressedImage"} <= checked
     for m in messages:
         assert isinstance(m["scene_seed"], str) and int(m["scene_seed"]) >= 0
         assert set(m) <= set(TRIAL_SCHEMA["properties"])
