@@ -43,6 +43,7 @@ if TYPE_CHECKING:  # the reader and writer need pandas and mcap, which a runtime
 REPLAY_METADATA = "evalharness.replay"
 MISMATCH_EXIT = 4
 COMPARED = ("status", "success", "steps", "stages")
+MAX_ENVS = 4  # envs a replay keeps open (one per task and options)
 _TIME = {
     "type": "object",
     "properties": {"sec": {"type": "integer", "minimum": 0}, "nsec": {"type": "integer"}},
@@ -463,7 +464,8 @@ def replay_trials(
     on_record: Callable[[int, TrialRecord, int], None],
 ) -> None:
     """Run each trial through `rollout.run_trial` with a recorder writing to `channels` (one env
-    per task and options, kept for the run); `on_record(index, record, end_ns)` after each. The
+    per task and options, the MAX_ENVS last used kept: a LIBERO env holds ~300 MB);
+    `on_record(index, record, end_ns)` after each. The
     timeline: each trial on simulation time, starting on the whole second after the last."""
     envs: dict[tuple[str, str], Any] = {}
     base_ns = 0
@@ -471,6 +473,9 @@ def replay_trials(
         for i, trial in enumerate(trials):
             env_key = (trial.key.task, json.dumps(dict(trial.options), sort_keys=True))
             if env_key not in envs:
+                if len(envs) >= MAX_ENVS:  # trials come in plan order, task by task
+                    oldest = envs.pop(next(iter(envs)))
+                    oldest.close()
                 envs[env_key] = suite.make_env(trial.key.task, trial.options)
             env = envs[env_key]
             if cameras:
