@@ -33,7 +33,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from evalharness.errors import EvalHarnessError, RunFailed
-from evalharness.rollout import TrialRecord, run_trial
+from evalharness.rollout import ERROR, TrialRecord, run_trial
 from evalharness.scenarios import Trial, key_string, parse_scenario
 
 if TYPE_CHECKING:  # the reader and writer need pandas and mcap, which a runtime may lack
@@ -475,8 +475,18 @@ def replay_trials(
             if env_key not in envs:
                 if len(envs) >= MAX_ENVS:  # trials come in plan order, task by task
                     oldest = envs.pop(next(iter(envs)))
-                    oldest.close()
-                envs[env_key] = suite.make_env(trial.key.task, trial.options)
+                    try:
+                        oldest.close()
+                    except Exception:  # closing is best effort
+                        pass
+                try:
+                    envs[env_key] = suite.make_env(trial.key.task, trial.options)
+                except Exception as exc:  # the trial's record, as in `run` (run_cached)
+                    failed = TrialRecord.failed(
+                        trial, ERROR, f"env construction failed: {type(exc).__name__}: {exc}"
+                    )
+                    on_record(i, failed, base_ns)
+                    continue
             env = envs[env_key]
             if cameras:
                 _check_cameras(env, cameras)
@@ -531,25 +541,35 @@ def _replay_in_runtime(
     child = RuntimeProcess(runtime, theirs, spec, entry=RUNTIME_ENTRY)
     child.start()
     theirs.close()
+
+    def died() -> RunFailed:
+        child.join(10)
+        return RunFailed(
+            f"the {runtime.spec.name} runtime's replay process died (exit code"
+            f" {child.exitcode}); its output is above"
+        )
+
     try:
-        ours.send(list(trials))
+        try:
+            with _no_sigpipe():  # a child dead at start: an error, not a silent SIGPIPE death
+                ours.send(list(trials))
+        except OSError:
+            raise died() from None
         while True:
             try:
                 message = ours.recv()
             except EOFError:
-                child.join(10)
-                raise EvalHarnessError(
-                    f"the {runtime.spec.name} runtime's replay process died (exit code"
-                    f" {child.exitcode}); its output is above"
-                ) from None
+                raise died() from None
             kind = message[0]
             if kind == "message":
                 channels.message(*message[1:])
             elif kind == "trial":
                 _, index, record, end = message
                 finish(chosen[index], record, end)
-            elif kind == "error":
+            elif kind == "error":  # the user's to fix (e.g. an unknown camera): exit 2
                 raise EvalHarnessError(message[1])
+            elif kind == "failed":  # the simulator or the policy client broke: exit 3
+                raise RunFailed(f"replay in the {runtime.spec.name} runtime failed: {message[1]}")
             else:
                 break
     finally:
@@ -557,6 +577,25 @@ def _replay_in_runtime(
         child.join(30)
         child.kill()
         child.join()
+
+
+class _no_sigpipe:
+    """SIGPIPE ignored for a block (the CLI restores its default, which kills the process on a
+    write to a closed pipe), so that such a write raises BrokenPipeError instead."""
+
+    def __enter__(self) -> None:
+        import signal
+        import threading
+
+        self.previous = None
+        if threading.current_thread() is threading.main_thread():
+            self.previous = signal.signal(signal.SIGPIPE, signal.SIG_IGN)
+
+    def __exit__(self, *exc: object) -> None:
+        import signal
+
+        if self.previous is not None:
+            signal.signal(signal.SIGPIPE, self.previous)
 
 
 class _Forward(_Channels):
@@ -571,15 +610,22 @@ class _Forward(_Channels):
 
 def runtime_child(fd: int) -> None:
     """The replay loop in a runtime's interpreter (see `_replay_in_runtime`)."""
+    import signal
     import sys
     from multiprocessing.connection import Connection
 
     from evalharness.policies.loader import build_policy, close_quietly
     from evalharness.suites import load_adapter
 
+    # the parent handles Ctrl-C (sent to the whole process group) and closes the pipe: this
+    # process then stops at its next message, quietly
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     spec = json.loads(sys.stdin.read())
     conn = Connection(fd)
-    trials = conn.recv()
+    try:
+        trials = conn.recv()
+    except (EOFError, OSError):
+        return
     policy = None
     try:
         suite = load_adapter(spec["adapter"])
@@ -598,8 +644,12 @@ def runtime_child(fd: int) -> None:
             lambda i, record, end: conn.send(("trial", i, record, end)),
         )
         conn.send(("done",))
+    except (BrokenPipeError, EOFError, ConnectionResetError):
+        pass  # the parent is gone (Ctrl-C, or its own error)
     except EvalHarnessError as exc:
-        conn.send(("error", str(exc)))
+        _send_quietly(conn, ("error", str(exc)))
+    except Exception as exc:
+        _send_quietly(conn, ("failed", f"{type(exc).__name__}: {exc}"))
     finally:
         if policy is not None:
             close_quietly(policy)
@@ -625,3 +675,10 @@ class ReplayMismatch(RunFailed):
     """Replayed outcomes differ from the recorded ones (exit code 4)."""
 
     exit_code = MISMATCH_EXIT
+
+
+def _send_quietly(conn: Any, message: tuple[Any, ...]) -> None:
+    try:
+        conn.send(message)
+    except OSError:  # the parent is gone
+        pass
