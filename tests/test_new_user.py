@@ -984,6 +984,7 @@ def test_studies_take_the_run_options_and_epilogs_list_their_codes(cli):
     assert codes("compare") == {0, 2, 70}
     assert codes("gate") == {0, 1, 2, 70}
     assert codes("run") == {0, 2, 3, 130, 70}
+    assert codes("replay") == {0, 2, 3, 4, 130, 70}
     assert 1 not in codes("sweep") and 1 not in codes("plan")
 
 

@@ -16,7 +16,7 @@ import click
 from evalharness.cli import exit_codes
 
 
-@click.command(epilog=exit_codes(0, 2, 4, 130))
+@click.command(epilog=exit_codes(0, 2, 3, 4, 130))
 @click.argument("run_file", type=click.Path(dir_okay=False, path_type=Path), metavar="RUN.mcap")
 @click.option("--trial", "keys", multiple=True, metavar="KEY", help="A trial key (repeatable).")
 @click.option("--failures", is_flag=True, help="Every trial that did not succeed.")
