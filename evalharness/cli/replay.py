@@ -148,7 +148,8 @@ def replay(
         identity = policy_identity(recorded["spec"], ckpt, recorded.get("args"))
         policy = None
     service = None
-    served: tuple[str, str | None] | None = None
+    served: tuple[str, str | None] | None = None  # the policy server a runtime's child uses
+    needs_images = True
     try:
         for warning in check_policy(run, identity):
             click.echo(f"warning: {warning}", err=True)
@@ -194,35 +195,21 @@ def replay(
             for m in mismatches:
                 click.echo(f"  {m.field}: recorded {m.recorded!r}, replayed {m.replayed!r}")
 
-        if served is not None:
-            result = do_replay(
-                run,
-                plan,
-                chosen,
-                served[0],
-                suite,
-                out,
-                info,
-                camera_names,
-                camera_size,
-                on_trial=report,
-                runtime=runtime,
-                needs_images=needs_images,
-                token=served[1],
-            )
-        else:
-            result = do_replay(
-                run,
-                plan,
-                chosen,
-                policy,
-                suite,
-                out,
-                info,
-                camera_names,
-                camera_size,
-                on_trial=report,
-            )
+        result = do_replay(
+            run,
+            plan,
+            chosen,
+            served[0] if served is not None else policy,
+            suite,
+            out,
+            info,
+            camera_names,
+            camera_size,
+            on_trial=report,
+            runtime=runtime,
+            needs_images=needs_images,
+            token=served[1] if served is not None else None,
+        )
     finally:
         if policy is not None:
             close_quietly(policy)
