@@ -123,6 +123,22 @@ class Cluster:
         assert self.node is not None
         return _kill_tree(self.node)
 
+    def client_server_logs(self) -> str:
+        """The tail of the head's Ray Client server logs (the proxy and its per-client servers),
+        for an assertion message: Ray's own error names only the file."""
+        import glob
+
+        for proxy in sorted(glob.glob("/tmp/ray/session_*/logs/ray_client_server.err")):
+            text = Path(proxy).read_text(errors="replace")
+            if f"port={self.client_port}," not in text:
+                continue
+            tails = []
+            for log in sorted(Path(proxy).parent.glob("ray_client_server*.err")):
+                lines = log.read_text(errors="replace").splitlines()[-25:]
+                tails.append(f"--- {log}\n" + "\n".join(lines))
+            return "\n".join(tails)
+        return "(no Ray Client server log found)"
+
     def stop(self) -> None:
         for proc in (self.node, self.head):
             if proc is not None and proc.poll() is None:
@@ -306,7 +322,7 @@ def test_a_ray_client_address_gives_the_local_outcomes(cluster, tmp_path):
         *policy, "--suite", sc, "--workers", "2", "-o", str(remote),
         "--executor", "ray", "--ray-address", cluster.client_address,
     )  # fmt: skip
-    assert proc.returncode == 0, proc.stderr
+    assert proc.returncode == 0, proc.stderr + cluster.client_server_logs()
     assert outcomes(remote) == outcomes(local)
     assert read_run(remote).execution[-1]["executor"] == "ray"
 
@@ -550,3 +566,41 @@ def test_ray_is_never_imported_by_help_or_a_local_run(tmp_path):
         assert proc.returncode == 0, proc.stderr
         assert proc.stdout.rstrip().endswith("NO-RAY"), (args, proc.stdout[-200:])
     assert read_run(out).complete
+
+
+def test_a_ray_client_init_the_server_could_not_complete_is_tried_again():
+    """Ray Client's "Initialization failure from server" (the head's per-client server did not
+    come up in time) is tried again, up to three attempts, with the server's last traceback line
+    in the error; a HOST:PORT address is not retried (Ray retries those itself)."""
+    from evalharness.executors.ray import _init_at, _one_line
+
+    server_said = (
+        "Initialization failure from server:\nTraceback (most recent call last):\n"
+        '  File "proxier.py", line 763, in Datapath\n'
+        "RuntimeError: Proxy failed to Connect to backend! Check `ray_client_server.err`\n"
+    )
+
+    class Ray:
+        def __init__(self, failures: int) -> None:
+            self.failures, self.calls = failures, 0
+
+        def init(self, address: str, **kwargs: object) -> None:
+            self.calls += 1
+            if self.calls <= self.failures:
+                raise ConnectionAbortedError(server_said)
+
+    once = Ray(failures=1)
+    _init_at(once, "ray://127.0.0.1:10001", {})
+    assert once.calls == 2
+    always = Ray(failures=10)
+    with pytest.raises(ConnectionAbortedError) as info:
+        _init_at(always, "ray://127.0.0.1:10001", {})
+    assert always.calls == 3
+    assert _one_line(info.value) == (
+        "Initialization failure from server: RuntimeError: Proxy failed to Connect to backend!"
+        " Check `ray_client_server.err`"
+    )
+    direct = Ray(failures=1)
+    with pytest.raises(ConnectionAbortedError):
+        _init_at(direct, "127.0.0.1:6379", {})
+    assert direct.calls == 1

@@ -52,6 +52,35 @@ def _import_ray() -> Any:
     return ray
 
 
+CLIENT_INIT_ATTEMPTS = 3
+
+
+def _init_at(ray: Any, address: str, kwargs: dict[str, Any]) -> None:
+    """`ray.init` at an address. Through Ray Client (`ray://`) the head starts a server process
+    for each client; when that does not come up in time on a loaded head, Ray answers
+    "Initialization failure from server" and leaves nothing connected: try again, twice."""
+    for attempt in range(CLIENT_INIT_ATTEMPTS):
+        try:
+            ray.init(address=address, **kwargs)
+            return
+        except ConnectionAbortedError:
+            if not address.startswith("ray://") or attempt == CLIENT_INIT_ATTEMPTS - 1:
+                raise
+            time.sleep(2.0 * (attempt + 1))
+
+
+def _one_line(exc: BaseException) -> str:
+    """An exception as one line. Ray Client puts the server's traceback under a heading line
+    ("Initialization failure from server:"): keep the heading and the traceback's last line,
+    which says what failed."""
+    lines = [line.strip() for line in str(exc).strip().splitlines() if line.strip()]
+    if not lines:
+        return type(exc).__name__
+    if len(lines) > 1 and lines[0].endswith(":"):
+        return f"{lines[0]} {lines[-1]}"
+    return lines[0]
+
+
 def _check_reachable(address: str, timeout: float = 5.0) -> None:
     """Fail fast (Ray itself retries for minutes) when HOST:PORT does not answer."""
     import socket
@@ -304,7 +333,7 @@ class RayExecutor:
             term = signal.getsignal(signal.SIGTERM)
             try:
                 if address:
-                    ray.init(address=address, **kwargs)
+                    _init_at(ray, address, kwargs)
                 else:
                     runs = _local_cluster_runs()
                     joined = False
@@ -320,7 +349,7 @@ class RayExecutor:
                         atexit.register(ray.shutdown)
             except Exception as exc:
                 where = f"the Ray cluster at {address}" if address else "a local Ray cluster"
-                cause = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+                cause = _one_line(exc)
                 raise EvalHarnessError(f"cannot join {where}: {cause}") from None
             finally:
                 if threading.current_thread() is threading.main_thread() and term is not None:
