@@ -25,6 +25,7 @@ import base64
 import io
 import json
 import math
+import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -33,7 +34,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from evalharness.errors import EvalHarnessError, RunFailed
-from evalharness.rollout import ERROR, TrialRecord, run_trial
+from evalharness.rollout import ERROR, TIMEOUT, TrialRecord, run_trial
 from evalharness.scenarios import Trial, key_string, parse_scenario
 
 if TYPE_CHECKING:  # the reader and writer need pandas and mcap, which a runtime may lack
@@ -136,6 +137,7 @@ class ReplayResult:
     replayed: list[TrialRecord] = field(default_factory=list)
     mismatches: list[Mismatch] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
+    not_compared: list[str] = field(default_factory=list)  # keys, see `compared`
 
 
 def select(
@@ -201,6 +203,15 @@ def check_policy(run: Run, identity: Mapping[str, Any]) -> list[str]:
             " digests): outcomes may not reproduce"
         )
     return warnings
+
+
+def compared(recorded: Mapping[str, Any], replayed: TrialRecord) -> bool:
+    """Whether the replayed outcome is checked against the recorded one. A trial recorded as
+    error or timeout whose replay ended otherwise is not: its recorded status was not an outcome
+    of the trial (a worker, the network or the wall clock failed it, none of which its key
+    fixes), so that replay says what the trial does, not that it is unreproducible. A recorded
+    error that replays as the same error (a policy raising on that observation) is compared."""
+    return recorded["status"] not in (ERROR, TIMEOUT) or replayed.status == recorded["status"]
 
 
 def compare_outcome(recorded: Mapping[str, Any], replayed: TrialRecord) -> list[Mismatch]:
@@ -386,10 +397,11 @@ def replay(
     info: dict[str, Any],
     cameras: Sequence[str] = (),
     camera_size: int = 128,
-    on_trial: Callable[[TrialRecord, list[Mismatch]], None] | None = None,
+    on_trial: Callable[[TrialRecord, list[Mismatch], Mapping[str, Any]], None] | None = None,
     runtime: Any = None,
     needs_images: bool = True,
     token: str | None = None,
+    trial_timeout: float | None = None,
 ) -> ReplayResult:
     """Replay `chosen` (recorded trials of `run`, in `plan`: `planned_trials(run)`) with
     `policy` on `suite`, writing `out`. With `runtime` (an installed `evalharness.runtime`
@@ -397,7 +409,8 @@ def replay(
     that interpreter, `policy` is then the spec of a policy server ("remote:HOST:PORT", its
     `token`) and the child streams every channel message back to be written here;
     `needs_images` (the policy reads cameras) decides, as in `run`, whether the runtime's env
-    renders them."""
+    renders them. A trial that runs longer than `trial_timeout` seconds is recorded as
+    "timeout", as in `run`; `on_trial(record, mismatches, recorded)` after each trial."""
     from evalharness.record.reader import trial_key_string
     from evalharness.record.writer import RunWriter
 
@@ -407,22 +420,27 @@ def replay(
 
         def finish(recorded: Mapping[str, Any], record: TrialRecord, end: int) -> None:
             key = trial_key_string(recorded)
-            mismatches = compare_outcome(recorded, record)
-            verdict = (
-                "reproduced"
-                if not mismatches
-                else "MISMATCH: "
-                + "; ".join(
-                    f"{m.field} recorded {m.recorded!r}, replayed {m.replayed!r}"
-                    for m in mismatches
+            if compared(recorded, record):
+                mismatches = compare_outcome(recorded, record)
+                verdict = (
+                    "reproduced"
+                    if not mismatches
+                    else "MISMATCH: "
+                    + "; ".join(
+                        f"{m.field} recorded {m.recorded!r}, replayed {m.replayed!r}"
+                        for m in mismatches
+                    )
                 )
-            )
+            else:
+                mismatches = []
+                result.not_compared.append(key)
+                verdict = f"not compared: recorded {recorded['status']} ({recorded.get('error')})"
             channels.log(end, f"{key}: {record.status}, success={record.success}; {verdict}")
             writer.write(record, log_time=end)
             result.replayed.append(record)
             result.mismatches += mismatches
             if on_trial is not None:
-                on_trial(record, mismatches)
+                on_trial(record, mismatches, recorded)
 
         trials = [plan[trial_key_string(recorded)] for recorded in chosen]
         try:
@@ -436,11 +454,21 @@ def replay(
                     channels,
                     cameras,
                     lambda i, record, end: finish(chosen[i], record, end),
+                    trial_timeout,
                 )
             else:
                 served = (policy, token)
                 _replay_in_runtime(
-                    runtime, run, trials, chosen, served, channels, cameras, needs_images, finish
+                    runtime,
+                    run,
+                    trials,
+                    chosen,
+                    served,
+                    channels,
+                    cameras,
+                    needs_images,
+                    finish,
+                    trial_timeout,
                 )
         finally:
             writer.add_metadata(
@@ -462,11 +490,13 @@ def replay_trials(
     channels: _Channels,
     cameras: Sequence[str],
     on_record: Callable[[int, TrialRecord, int], None],
+    trial_timeout: float | None = None,
 ) -> None:
     """Run each trial through `rollout.run_trial` with a recorder writing to `channels` (one env
     per task and options, the MAX_ENVS last used kept: a LIBERO env holds ~300 MB);
-    `on_record(index, record, end_ns)` after each. The
-    timeline: each trial on simulation time, starting on the whole second after the last."""
+    `on_record(index, record, end_ns)` after each. A trial still running after `trial_timeout`
+    seconds is stopped and recorded as "timeout". The timeline: each trial on simulation time,
+    starting on the whole second after the last."""
     envs: dict[tuple[str, str], Any] = {}
     base_ns = 0
     try:
@@ -492,8 +522,19 @@ def replay_trials(
                 _check_cameras(env, cameras)
             key = key_string(trial.key, trial.repeat)
             recorder = _Recorder(channels, env, key, base_ns, cameras)
+            started = time.perf_counter()
             try:
-                record = run_trial(trial, env, policy, adapter, observer=recorder)
+                with _Deadline(trial_timeout):
+                    record = run_trial(trial, env, policy, adapter, observer=recorder)
+            except _TimedOut:
+                abort = getattr(policy, "abort", None)  # release the trial (a served policy)
+                if callable(abort):
+                    try:
+                        abort()
+                    except Exception:
+                        pass
+                reason = f"trial exceeded --trial-timeout {trial_timeout}s"
+                record = TrialRecord.failed(trial, TIMEOUT, reason, time.perf_counter() - started)
             finally:
                 recorder.close()
             end = max(recorder.last_ns, base_ns)
@@ -505,6 +546,43 @@ def replay_trials(
                 env.close()
             except Exception:
                 pass
+
+
+class _TimedOut(BaseException):
+    """Raised in the main thread by `_Deadline`'s alarm (a BaseException: `run_trial` turns
+    every Exception into the trial's error record)."""
+
+
+class _Deadline:
+    """SIGALRM after `seconds` (none: no limit), raising `_TimedOut` wherever the main thread
+    then runs Python code: a policy waiting on its server, a step loop. A hang inside one C call
+    (a renderer's initialization, say) is not interrupted; Ctrl-C stops it."""
+
+    def __init__(self, seconds: float | None) -> None:
+        self.seconds = seconds
+        self.armed = False
+
+    def __enter__(self) -> None:
+        import signal
+        import threading
+
+        if self.seconds is None or threading.current_thread() is not threading.main_thread():
+            return
+        self.previous = signal.signal(signal.SIGALRM, self._expired)
+        signal.setitimer(signal.ITIMER_REAL, self.seconds)
+        self.armed = True
+
+    @staticmethod
+    def _expired(signum: int, frame: Any) -> None:
+        raise _TimedOut
+
+    def __exit__(self, *exc: object) -> None:
+        import signal
+
+        if self.armed:
+            signal.setitimer(signal.ITIMER_REAL, 0)
+            signal.signal(signal.SIGALRM, self.previous)
+            self.armed = False
 
 
 RUNTIME_ENTRY = "evalharness.replay:runtime_child"
@@ -520,6 +598,7 @@ def _replay_in_runtime(
     cameras: Sequence[str],
     needs_images: bool,
     finish: Callable[[Mapping[str, Any], TrialRecord, int], None],
+    trial_timeout: float | None = None,
 ) -> None:
     """The trials in a child of the runtime's interpreter (it loads this evalharness), which
     sends back ("message", topic, schema, t, data) for every channel message, ("trial", index,
@@ -537,6 +616,7 @@ def _replay_in_runtime(
         "cameras": list(cameras),
         "camera_size": channels.size,
         "needs_images": needs_images,
+        "trial_timeout": trial_timeout,
     }
     child = RuntimeProcess(runtime, theirs, spec, entry=RUNTIME_ENTRY)
     child.start()
@@ -642,6 +722,7 @@ def runtime_child(fd: int) -> None:
             channels,
             spec["cameras"],
             lambda i, record, end: conn.send(("trial", i, record, end)),
+            spec.get("trial_timeout"),
         )
         conn.send(("done",))
     except (BrokenPipeError, EOFError, ConnectionResetError):

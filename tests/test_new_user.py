@@ -374,6 +374,16 @@ def _bad_invocations(tmp_path):
             ["replay", str(good), "--all", "-o", str(good)],
             ["replay", str(good), "--all", "-o", str(tmp_path / "r.mcap"), "--cameras", ","],
             ["replay", str(good), "--all"],
+            ["replay", str(good), "--all", "-o", str(tmp_path / "r.mcap"), "--trial-timeout", "0"],
+            [
+                "replay",
+                str(good),
+                "--all",
+                "-o",
+                str(tmp_path / "r.mcap"),
+                "--trial-timeout",
+                "nan",
+            ],
         ],
         "serve": [
             ["serve", "--policy", "plugin:oracle", "--port", "0", "--host", "0.0.0.0"],

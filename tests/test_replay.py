@@ -315,6 +315,8 @@ def test_changed_policy_code_is_a_warning_and_the_outcome_check_decides(tmp_path
     run_file = tmp_path / "run.mcap"
     proc = cli("run", "--policy", f"{plugin}:make", "--suite", str(scenario), "-o", str(run_file))
     assert proc.returncode == 0, proc.stderr
+    proc = cli("replay", str(run_file), "--all", "-o", str(tmp_path / "r0.mcap"))
+    assert proc.returncode == 0 and "code differs" not in proc.stderr, proc.stderr  # unchanged
     plugin.write_text(source + "# edited after the run\n")
     proc = cli("replay", str(run_file), "--all", "-o", str(tmp_path / "r1.mcap"))
     assert proc.returncode == 0, proc.stderr
@@ -332,3 +334,61 @@ def test_changed_policy_code_is_a_warning_and_the_outcome_check_decides(tmp_path
     proc = cli("replay", str(run_file), "--all", "-o", str(tmp_path / "r2.mcap"))
     assert proc.returncode == 4 and "code differs" in proc.stderr
     assert "did not reproduce" in proc.stderr
+
+
+FAULTS = str(Path(__file__).with_name("fault_policies.py"))
+
+
+def test_recorded_errors_and_timeouts_are_replayed_not_counted_as_unreproducible(tmp_path, cli):
+    """A trial recorded as error by a fault that has since gone (Flaky: an infrastructure
+    failure) replays normally and is shown, not compared (exit 0); an error the policy raises
+    on that trial every time is replayed as that error and compared (reproduced); a trial that
+    hangs, recorded as timeout by `run --trial-timeout`, is stopped by `replay --trial-timeout`
+    and reproduces its timeout."""
+    scenario = tmp_path / "mw.toml"
+    scenario.write_text(SCENARIO.replace("episodes = 3\ntrials = 1", "episodes = 1\ntrials = 2"))
+    flag = tmp_path / "fault-on"
+    flag.write_text("")
+    key = "replay-mw/reach-v3/0/1"
+
+    def record(name: str, *extra: str, env: dict | None = None) -> Path:
+        out = tmp_path / f"{name}.mcap"
+        proc = cli(
+            "run", "--policy", f"{FAULTS}:{name}", "--suite", str(scenario), "-o", str(out),
+            "--workers", "1", *extra, env=env,
+        )  # fmt: skip
+        assert proc.returncode == 0, proc.stderr
+        trials = read_run(out).trials
+        status = dict(zip(trials["key"], trials["status"], strict=True))
+        assert status == {
+            "replay-mw/reach-v3/0/0": "ok",
+            key: "error" if extra == () else "timeout",
+        }
+        return out
+
+    flaky = record("Flaky", env={"EVALHARNESS_TEST_FAULT": str(flag)})
+    flag.unlink()  # the infrastructure is fixed
+    proc = cli("replay", str(flaky), "--failures", "-o", str(tmp_path / "flaky-replay.mcap"))
+    assert proc.returncode == 0, proc.stderr
+    assert "code differs" not in proc.stderr  # the same file plugin: no warning
+    assert f"{key}: not compared, recorded error (RuntimeError: flaky infrastructure" in proc.stdout
+    assert "replayed ok, success=" in proc.stdout
+    assert "replayed 2 trials: 1 reproduced, 1 recorded as error or timeout not compared" in (
+        proc.stdout
+    )
+    assert list(read_run(tmp_path / "flaky-replay.mcap").trials["status"]) == ["ok", "ok"]
+
+    raising = record("Raise")
+    proc = cli("replay", str(raising), "--trial", key, "-o", str(tmp_path / "raise-replay.mcap"))
+    assert proc.returncode == 0, proc.stderr
+    assert f"{key}: reproduced (error, success=False, 0 steps)" in proc.stdout
+    assert "replayed 1 trials: all reproduced" in proc.stdout
+
+    hanging = record("Hang", "--trial-timeout", "3")
+    out = tmp_path / "hang-replay.mcap"
+    proc = cli("replay", str(hanging), "--trial", key, "--trial-timeout", "3", "-o", str(out))
+    assert proc.returncode == 0, proc.stderr
+    assert f"{key}: reproduced (timeout, success=False, 0 steps)" in proc.stdout
+    replayed = read_run(out).records
+    assert [r["status"] for r in replayed] == ["timeout"]
+    assert replayed[0]["error"] == "trial exceeded --trial-timeout 3.0s"

@@ -7,6 +7,7 @@ import json
 import os
 import shlex
 import sys
+from collections.abc import Mapping
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -14,12 +15,17 @@ from typing import Any
 import click
 
 from evalharness.cli import exit_codes
+from evalharness.cli.options import FiniteFloatRange
 
 
 @click.command(epilog=exit_codes(0, 2, 3, 4, 130))
 @click.argument("run_file", type=click.Path(dir_okay=False, path_type=Path), metavar="RUN.mcap")
 @click.option("--trial", "keys", multiple=True, metavar="KEY", help="A trial key (repeatable).")
-@click.option("--failures", is_flag=True, help="Every trial that did not succeed.")
+@click.option(
+    "--failures",
+    is_flag=True,
+    help="Every trial that did not succeed (failed, error or timeout).",
+)
 @click.option("--all", "every", is_flag=True, help="Every recorded trial.")
 @click.option(
     "-o",
@@ -61,6 +67,13 @@ from evalharness.cli import exit_codes
     show_default=True,
     help="Camera frame width and height in pixels.",
 )
+@click.option(
+    "--trial-timeout",
+    type=FiniteFloatRange(min=0, min_open=True),
+    default=None,
+    metavar="SECONDS",
+    help="Record a replayed trial that runs longer as 'timeout' (as `run` does).",
+)
 def replay(
     run_file: Path,
     keys: tuple[str, ...],
@@ -72,6 +85,7 @@ def replay(
     policy_spec: str | None,
     cameras: str | None,
     camera_size: int,
+    trial_timeout: float | None,
 ) -> None:
     """Re-execute trials of RUN.mcap from what it records (scenario, seeds, policy, checkpoint
     and its digest), check that each replayed outcome (status, success, steps, stages) is the
@@ -80,7 +94,9 @@ def replay(
     --cameras, camera frames (foxglove.CompressedImage), on simulation time.
 
     Exit code 4 when a replayed outcome differs from the recorded one (each difference is
-    listed): the trial is not reproducible with this code and machine."""
+    listed): the trial is not reproducible with this code and machine. A trial recorded as
+    error or timeout that replays otherwise is shown, not compared: its recorded status came
+    from the infrastructure or the wall clock, which the trial's key does not fix."""
     from evalharness.errors import EvalHarnessError
 
     if sum((bool(keys), failures, every)) != 1:
@@ -151,8 +167,7 @@ def replay(
     served: tuple[str, str | None] | None = None  # the policy server a runtime's child uses
     needs_images = True
     try:
-        for warning in check_policy(run, identity):
-            click.echo(f"warning: {warning}", err=True)
+        check_policy(run, identity)  # a changed checkpoint is refused before anything is built
         if runtime is not None:  # the policy stays here, served to the runtime's replay process
             from evalharness.runner import _reads_images
             from evalharness.service.local import TOKEN_ENV, start_local_service
@@ -165,9 +180,18 @@ def replay(
                 )
                 service.wait_ready()
                 served = (service.spec, service.token)
+                client = build_policy(service.spec, None, {}, service.token)
+                try:  # the identity the service computed after building the policy
+                    identity = dict(client.identity["served"])
+                finally:
+                    close_quietly(client)
             needs_images = policy_spec is not None or _reads_images(recorded["spec"])
         elif policy is None:
             policy = build_policy(recorded["spec"], ckpt, recorded.get("args"))
+            # after the build, as `run` does: the modules a file plugin imported are its code
+            identity = policy_identity(recorded["spec"], ckpt, recorded.get("args"))
+        for warning in check_policy(run, identity):
+            click.echo(f"warning: {warning}", err=True)
         suite = None if runtime is not None else load_adapter(run.info["suite"]["adapter"])
         ensure_dir(out.parent)
         info = {
@@ -184,12 +208,19 @@ def replay(
             },
         }
 
-        def report(record: object, mismatches: list[Any]) -> None:
+        def report(record: object, mismatches: list[Any], was: Mapping[str, Any]) -> None:
+            from evalharness.replay import compared
             from evalharness.rollout import TrialRecord
 
             assert isinstance(record, TrialRecord)
             key = f"{record.key}" + (f"#{record.repeat}" if record.repeat else "")
             what = f"{record.status}, success={record.success}, {record.steps} steps"
+            if not compared(was, record):
+                click.echo(
+                    f"{key}: not compared, recorded {was['status']} ({was.get('error')});"
+                    f" replayed {what}"
+                )
+                return
             verdict = "reproduced" if not mismatches else "MISMATCH"
             click.echo(f"{key}: {verdict} ({what})")
             for m in mismatches:
@@ -209,6 +240,7 @@ def replay(
             runtime=runtime,
             needs_images=needs_images,
             token=served[1] if served is not None else None,
+            trial_timeout=trial_timeout,
         )
     finally:
         if policy is not None:
@@ -224,4 +256,10 @@ def replay(
             [str(m) for m in result.mismatches],
         )
     channels = "actions, observations, poses, stages" + (", cameras" if camera_names else "")
-    click.echo(f"replayed {n} trials: all reproduced; wrote {out} ({channels})")
+    skipped = len(result.not_compared)
+    verdict = (
+        "all reproduced"
+        if not skipped
+        else f"{n - skipped} reproduced, {skipped} recorded as error or timeout not compared"
+    )
+    click.echo(f"replayed {n} trials: {verdict}; wrote {out} ({channels})")
