@@ -278,13 +278,8 @@ def _runtime_of(cfg: RunConfig) -> Any:
         return None
     from evalharness.runtime import get_runtime
 
-    runtime = get_runtime(name).require(f"the {cfg.scenario.adapter} suite")
-    if cfg.executor == "ray":
-        raise EvalHarnessError(
-            f"the {cfg.scenario.adapter} suite runs on the local executor only (its workers"
-            f" need the {name} runtime on every node): drop --executor ray"
-        )
-    return runtime
+    # with --executor ray each actor finds the runtime on its own node (the same path there)
+    return get_runtime(name).require(f"the {cfg.scenario.adapter} suite")
 
 
 def _reads_images(policy: str) -> bool:

@@ -283,7 +283,6 @@ def test_a_missing_runtime_is_one_clear_error(tmp_path):
     "args, message",
     [
         (["--tasks", "open_the_middle_drawer_of_the_cabinet"], "no scripted expert"),
-        (["--executor", "ray"], "local executor only"),
         (["--episodes", "51", "--tasks", TASKS["libero_goal"]], "50 initial states"),
     ],
 )
@@ -324,3 +323,52 @@ def test_init_states_are_read_without_unpickling_objects(tmp_path):
         z.writestr("archive/data.pkl", pickle.dumps(Evil(), protocol=2))
     with pytest.raises(pickle.UnpicklingError, match="refused"):
         load_init_states(bad)
+
+
+def test_a_runtime_worker_exits_with_its_parent(runtime, tmp_path):
+    """A runtime worker whose parent is killed (a Ray actor killed by --trial-timeout or a lost
+    node) exits within seconds, even while it is busy: here it waits up to 120 s for a policy
+    server that never answers."""
+    import signal
+    import sys
+    import time
+
+    import psutil
+    from test_service import free_port
+
+    parent = subprocess.Popen(
+        [
+            sys.executable,
+            "-c",
+            "import multiprocessing as mp, time\n"
+            "from evalharness.executors.local import WorkerSpec\n"
+            "from evalharness.executors.runtime_worker import RuntimeProcess\n"
+            "from evalharness.runtime import get_runtime\n"
+            "ours, theirs = mp.Pipe()\n"
+            f"spec = WorkerSpec('libero', 'remote:127.0.0.1:{free_port()}', None, {{}}, 't',"
+            " 120.0, False)\n"
+            "child = RuntimeProcess(get_runtime('libero'), theirs, spec)\n"
+            "child.start()\n"
+            "print(child.popen.pid, flush=True)\n"
+            "time.sleep(600)\n",
+        ],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    assert parent.stdout is not None
+    child = psutil.Process(int(parent.stdout.readline()))
+    time.sleep(3)
+    assert child.is_running() and child.status() != psutil.STATUS_ZOMBIE  # still waiting
+    parent.send_signal(signal.SIGKILL)
+    parent.wait()
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline:
+        try:
+            if child.status() == psutil.STATUS_ZOMBIE:
+                break
+        except psutil.NoSuchProcess:
+            break
+        time.sleep(0.2)
+    else:
+        child.kill()
+        raise AssertionError("the runtime worker outlived its parent by 10 s")

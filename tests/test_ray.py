@@ -442,6 +442,59 @@ def test_the_policy_service_as_a_ray_actor(cluster, tmp_path, tiny_checkpoints):
     )
 
 
+LIBERO_SCENARIO = """
+name = "libero-ray"
+adapter = "libero"
+seed = 7
+episodes = 2
+trials = 1
+horizon = 30
+[options]
+camera_obs = false
+[[tasks]]
+name = "pick_up_the_alphabet_soup_and_place_it_in_the_basket"
+[[tasks]]
+name = "put_the_bowl_on_the_stove"
+"""
+
+
+def runtime_processes() -> list[int]:
+    """Processes of an evalharness runtime's interpreter (LIBERO's simulator workers)."""
+    import psutil
+
+    from evalharness.runtime import get_runtime
+
+    python = str(get_runtime("libero").python)
+    found = []
+    for p in psutil.process_iter(["cmdline", "status"]):
+        cmd = p.info["cmdline"] or []
+        if cmd and cmd[0] == python and p.info["status"] != psutil.STATUS_ZOMBIE:
+            found.append(p.pid)
+    return found
+
+
+def test_libero_on_ray_gives_the_local_outcomes(cluster, tmp_path):
+    """A LIBERO suite with --executor ray: each simulator actor runs its trials in a child of
+    the libero runtime's interpreter on its node, the policy served by a Ray actor (implied, as
+    locally); the outcomes are the local executor's and no runtime process outlives the run."""
+    sc = tmp_path / "libero-ray.toml"
+    sc.write_text(LIBERO_SCENARIO)
+    policy = ["--policy", "plugin:oracle", "--policy-arg", "noise_std=0.3", "--suite", str(sc)]
+    local, remote = tmp_path / "local.mcap", tmp_path / "ray.mcap"
+    assert run(*policy, "--workers", "2", "-o", str(local)).returncode == 0
+    proc = run(*policy, "-o", str(remote), "--executor", "ray", "--ray-address", cluster.address)
+    assert proc.returncode == 0, proc.stderr
+    assert outcomes(remote) == outcomes(local) and len(outcomes(local)) == 4
+    done = read_run(remote)
+    assert done.execution[-1]["executor"] == "ray" and done.info["service"]["mode"] == (
+        "policy-service"
+    )
+    deadline = time.monotonic() + 15
+    while runtime_processes() and time.monotonic() < deadline:
+        time.sleep(0.5)
+    assert runtime_processes() == []
+
+
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT], ids=["sigterm", "ctrl-c"])
 def test_sigterm_and_resume_on_ray_as_locally(cluster, tmp_path, sig):
     """SIGTERM (what a scheduler sends; Ray must not take it over) or Ctrl-C's SIGINT: exit

@@ -110,12 +110,6 @@ def replay(
         raise EvalHarnessError("--cameras needs at least one camera name")
     if camera_names:
         os.environ.setdefault("MUJOCO_GL", "egl")
-        try:
-            import PIL  # noqa: F401  (JPEG encoding)
-        except ImportError:
-            raise EvalHarnessError(
-                "--cameras needs Pillow: pip install 'evalharness[replay]'"
-            ) from None
 
     from evalharness.outputs import ensure_dir
     from evalharness.policies.loader import build_policy, close_quietly, policy_identity
@@ -138,6 +132,13 @@ def replay(
         from evalharness.runtime import get_runtime
 
         runtime = get_runtime(str(adapter_runtime(adapter))).require(f"replay of {adapter}")
+    elif camera_names:  # frames are encoded where they are rendered: a runtime has its Pillow
+        try:
+            import PIL  # noqa: F401  (JPEG encoding)
+        except ImportError:
+            raise EvalHarnessError(
+                "--cameras needs Pillow: pip install 'evalharness[replay]'"
+            ) from None
     plan = planned_trials(run)  # the scenario rebuilds the recorded trial set, before any work
     chosen = select(run, plan, keys, failures, every)
     if not chosen:

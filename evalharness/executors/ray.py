@@ -4,7 +4,9 @@ process) writes the run file exactly as with the local executor.
 * Each actor builds the suite adapter and the policy once (or connects to a policy server,
   `remote:`), caches one env per (task, options), and runs the trials it is sent through the
   same `rollout.run_trial`: a trial's outcome does not depend on where it ran. Trials and
-  records cross the cluster as plain data (dicts of numbers and strings).
+  records cross the cluster as plain data (dicts of numbers and strings). A suite whose
+  simulator lives in a runtime (LIBERO) runs in a child of that runtime's interpreter on the
+  actor's node, the local executor's runtime worker, querying the served policy.
 * Scheduling: two trials in flight per actor (the running one and the next), handing an actor
   more of the task it has, as locally.
 * Faults: an actor that dies (its process crashed, or its node was lost) gives its trials back to
@@ -140,13 +142,77 @@ def trial_from_data(data: dict[str, Any]) -> Trial:
     )
 
 
+class _RuntimeChild:
+    """A suite whose simulator lives in another Python (LIBERO): the actor runs its trials in a
+    child of that runtime's interpreter on its own node, the local executor's runtime worker
+    (the same messages over a local pipe between two of our processes), which queries the
+    served policy. The child exits with the actor (it watches its parent)."""
+
+    def __init__(self, spec: WorkerSpec, runtime_name: str) -> None:
+        import multiprocessing as mp
+
+        from evalharness.executors.runtime_worker import RuntimeProcess
+        from evalharness.runtime import get_runtime
+
+        runtime = get_runtime(runtime_name).require(
+            f"the {spec.adapter} suite on Ray node {_node_name()}"
+        )
+        self.conn, theirs = mp.Pipe()
+        self.process = RuntimeProcess(runtime, theirs, spec)
+        self.process.start()
+        theirs.close()
+        kind, value = self._receive()
+        if kind == "fatal":
+            raise EvalHarnessError(value)
+
+    def _receive(self) -> tuple[str, Any]:
+        try:
+            message = self.conn.recv()
+        except (EOFError, OSError):
+            # the simulator process died (a crash in the simulator): so does this actor, and
+            # the executor treats it as a lost worker (the trial is tried again, a bounded
+            # number of times), as when a simulator crashes an actor's own process
+            os._exit(70)
+        return message[0], message[1]
+
+    def run(self, trial: Trial) -> TrialRecord:
+        try:
+            self.conn.send(trial)
+        except OSError:
+            os._exit(70)
+        kind, value = self._receive()
+        assert kind == "result", kind
+        return value
+
+    def close(self) -> None:
+        try:
+            self.conn.send(None)
+        except OSError:
+            pass
+        self.process.join(10)
+        self.process.kill()
+        self.process.join()
+
+
+def _node_name() -> str:
+    import socket
+
+    return socket.gethostname()
+
+
 class SimWorker:
     """The body of a simulator actor (wrapped by `ray.remote` at start)."""
 
     def __init__(self, spec: dict[str, Any]) -> None:
         from evalharness.policies.loader import build_policy
+        from evalharness.suites import adapter_runtime
 
         self.spec = WorkerSpec(**spec)
+        self.child: _RuntimeChild | None = None
+        runtime = adapter_runtime(self.spec.adapter)
+        if runtime is not None:
+            self.child = _RuntimeChild(self.spec, str(runtime))
+            return
         self.suite = load_worker_suite(self.spec)
         self.policy = build_policy(
             self.spec.policy,
@@ -162,11 +228,16 @@ class SimWorker:
 
     def run(self, data: dict[str, Any]) -> dict[str, Any]:
         trial = trial_from_data(data)
+        if self.child is not None:
+            return self.child.run(trial).to_json()
         return run_cached(trial, self.suite, self.envs, self.policy, self.spec.adapter).to_json()
 
     def close(self) -> None:
         from evalharness.policies.loader import close_quietly
 
+        if self.child is not None:
+            self.child.close()
+            return
         for env in self.envs.values():
             try:
                 env.close()

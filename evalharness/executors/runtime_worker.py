@@ -40,8 +40,26 @@ CHILD_MAIN = "evalharness.executors.runtime_worker:child_main"
 def child_main(fd: int) -> None:
     from evalharness.executors.local import WorkerSpec, worker_main
 
+    _exit_with_parent()
     spec = WorkerSpec(**json.loads(sys.stdin.read()))
     worker_main(Connection(fd), spec)
+
+
+def _exit_with_parent(period: float = 1.0) -> None:
+    """Exit within `period` seconds of the parent's death, even in a trial that hangs: a Ray
+    actor killed by the executor (--trial-timeout, a lost node) must not leave its simulator
+    running. (Between trials the closed pipe ends the worker anyway.)"""
+    import threading
+    import time
+
+    parent = os.getppid()
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(period)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
 
 
 class RuntimeProcess:
