@@ -621,11 +621,14 @@ def test_ray_is_never_imported_by_help_or_a_local_run(tmp_path):
     assert read_run(out).complete
 
 
-def test_a_ray_client_init_the_server_could_not_complete_is_tried_again():
+def test_a_ray_client_init_the_server_could_not_complete_is_tried_again(monkeypatch):
     """Ray Client's "Initialization failure from server" (the head's per-client server did not
     come up in time) is tried again, up to three attempts, with the server's last traceback line
     in the error; a HOST:PORT address is not retried (Ray retries those itself)."""
+    from evalharness.executors import ray as executor
     from evalharness.executors.ray import _init_at, _one_line
+
+    monkeypatch.setattr(executor, "CLIENT_INIT_PAUSE", 0.01)  # not the 2 s and 4 s pauses
 
     server_said = (
         "Initialization failure from server:\nTraceback (most recent call last):\n"

@@ -55,6 +55,7 @@ def _import_ray() -> Any:
 
 
 CLIENT_INIT_ATTEMPTS = 3
+CLIENT_INIT_PAUSE = 2.0  # seconds before the second attempt, twice that before the third
 
 
 def _init_at(ray: Any, address: str, kwargs: dict[str, Any]) -> None:
@@ -68,7 +69,7 @@ def _init_at(ray: Any, address: str, kwargs: dict[str, Any]) -> None:
         except ConnectionAbortedError:
             if not address.startswith("ray://") or attempt == CLIENT_INIT_ATTEMPTS - 1:
                 raise
-            time.sleep(2.0 * (attempt + 1))
+            time.sleep(CLIENT_INIT_PAUSE * (attempt + 1))
 
 
 def _one_line(exc: BaseException) -> str:
