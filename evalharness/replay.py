@@ -206,12 +206,26 @@ def check_policy(run: Run, identity: Mapping[str, Any]) -> list[str]:
 
 
 def compared(recorded: Mapping[str, Any], replayed: TrialRecord) -> bool:
-    """Whether the replayed outcome is checked against the recorded one. A trial recorded as
-    error or timeout whose replay ended otherwise is not: its recorded status was not an outcome
-    of the trial (a worker, the network or the wall clock failed it, none of which its key
-    fixes), so that replay says what the trial does, not that it is unreproducible. A recorded
-    error that replays as the same error (a policy raising on that observation) is compared."""
+    """Whether the replayed outcome is checked against the recorded one. Not when the recorded
+    trial ended in error or timeout and its replay otherwise: that status was not an outcome of
+    the trial (a worker, the network or the wall clock failed it, none of which its key fixes),
+    and the replay says what the trial does. Nor when the replay timed out (--trial-timeout: the
+    wall clock again). A recorded error that replays as an error is compared, its exception
+    type included (a policy raising on that observation fails the same way every time)."""
+    if replayed.status == TIMEOUT and recorded["status"] != TIMEOUT:
+        return False
     return recorded["status"] not in (ERROR, TIMEOUT) or replayed.status == recorded["status"]
+
+
+def not_compared_reason(recorded: Mapping[str, Any], replayed: TrialRecord) -> str:
+    if replayed.status == TIMEOUT and recorded["status"] != TIMEOUT:
+        return f"the replay timed out ({replayed.error})"
+    return f"recorded {recorded['status']} ({recorded.get('error')})"
+
+
+def _error_kind(error: str | None) -> str | None:
+    """The exception type of a trial's error text ("RuntimeError: ... (at file:line)")."""
+    return None if error is None else error.partition(":")[0]
 
 
 def compare_outcome(recorded: Mapping[str, Any], replayed: TrialRecord) -> list[Mismatch]:
@@ -219,11 +233,16 @@ def compare_outcome(recorded: Mapping[str, Any], replayed: TrialRecord) -> list[
 
     key = trial_key_string(recorded)
     now = replayed.to_json()
-    return [
+    found = [
         Mismatch(key, name, recorded[name], now[name])
         for name in COMPARED
         if recorded[name] != now[name]
     ]
+    if recorded["status"] == ERROR and now["status"] == ERROR:
+        was, is_now = _error_kind(recorded.get("error")), _error_kind(now.get("error"))
+        if was != is_now:
+            found.append(Mismatch(key, "error", was, is_now))
+    return found
 
 
 class _Recorder:
@@ -342,7 +361,9 @@ class _Channels:
             if schema not in self.schemas:
                 self.schemas[schema] = self.writer.register_schema(schema, SCHEMAS[schema])
             channel = self.ids[topic] = self.writer.register_channel(topic, self.schemas[schema])
-        self.writer.add_message(channel, t, json.dumps(data).encode())
+        payload = json.dumps(data).encode()
+        with _whole():  # the MCAP writer's chunk and index stay consistent
+            self.writer.add_message(channel, t, payload)
 
     def values(self, topic: str, t: int, step: int, values: Any) -> None:
         vals = [float(v) if math.isfinite(float(v)) else 0.0 for v in np.asarray(values).ravel()]
@@ -434,7 +455,7 @@ def replay(
             else:
                 mismatches = []
                 result.not_compared.append(key)
-                verdict = f"not compared: recorded {recorded['status']} ({recorded.get('error')})"
+                verdict = f"not compared: {not_compared_reason(recorded, record)}"
             channels.log(end, f"{key}: {record.status}, success={record.success}; {verdict}")
             writer.write(record, log_time=end)
             result.replayed.append(record)
@@ -527,12 +548,21 @@ def replay_trials(
                 with _Deadline(trial_timeout):
                     record = run_trial(trial, env, policy, adapter, observer=recorder)
             except _TimedOut:
-                abort = getattr(policy, "abort", None)  # release the trial (a served policy)
-                if callable(abort):
-                    try:
-                        abort()
-                    except Exception:
-                        pass
+                # stopped anywhere: a served policy's connection may hold a reply not yet read
+                # (drop it: the next trial connects again), the env may be mid-step (build a
+                # new one for the next trial of its task, as `run` gives it a new worker)
+                for name in ("abandon", "abort"):
+                    release = getattr(policy, name, None)
+                    if callable(release):
+                        try:
+                            release()
+                        except Exception:
+                            pass
+                        break
+                try:
+                    envs.pop(env_key).close()
+                except Exception:
+                    pass
                 reason = f"trial exceeded --trial-timeout {trial_timeout}s"
                 record = TrialRecord.failed(trial, TIMEOUT, reason, time.perf_counter() - started)
             finally:
@@ -554,13 +584,17 @@ class _TimedOut(BaseException):
 
 
 class _Deadline:
-    """SIGALRM after `seconds` (none: no limit), raising `_TimedOut` wherever the main thread
-    then runs Python code: a policy waiting on its server, a step loop. A hang inside one C call
-    (a renderer's initialization, say) is not interrupted; Ctrl-C stops it."""
+    """SIGALRM after `seconds` (none: no limit), then every second until the block ends,
+    raising `_TimedOut` wherever the main thread then runs Python code: a policy waiting on its
+    server, a step loop (one that swallows an interrupt gets the next). A hang inside one C call
+    (a renderer's initialization, say) is not interrupted; Ctrl-C stops it. Writes that must not
+    be cut in half run inside `_whole()`, where the alarm waits."""
+
+    active: _Deadline | None = None  # the armed deadline, if any
 
     def __init__(self, seconds: float | None) -> None:
         self.seconds = seconds
-        self.armed = False
+        self.armed = self.done = False
 
     def __enter__(self) -> None:
         import signal
@@ -569,20 +603,41 @@ class _Deadline:
         if self.seconds is None or threading.current_thread() is not threading.main_thread():
             return
         self.previous = signal.signal(signal.SIGALRM, self._expired)
-        signal.setitimer(signal.ITIMER_REAL, self.seconds)
+        signal.setitimer(signal.ITIMER_REAL, self.seconds, 1.0)
         self.armed = True
+        _Deadline.active = self
 
-    @staticmethod
-    def _expired(signum: int, frame: Any) -> None:
-        raise _TimedOut
+    def _expired(self, signum: int, frame: Any) -> None:
+        if not self.done:
+            raise _TimedOut
 
     def __exit__(self, *exc: object) -> None:
         import signal
 
         if self.armed:
+            self.done = True  # first: an alarm from here on is ignored
             signal.setitimer(signal.ITIMER_REAL, 0)
             signal.signal(signal.SIGALRM, self.previous)
             self.armed = False
+            _Deadline.active = None
+
+
+class _whole:
+    """A block the deadline's alarm does not cut: a message written to the replay file or sent
+    to the parent (SIGALRM is blocked meanwhile and delivered after it)."""
+
+    def __enter__(self) -> None:
+        import signal
+
+        self.blocked = _Deadline.active is not None
+        if self.blocked:
+            signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGALRM})
+
+    def __exit__(self, *exc: object) -> None:
+        import signal
+
+        if self.blocked:
+            signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGALRM})
 
 
 RUNTIME_ENTRY = "evalharness.replay:runtime_child"
@@ -685,7 +740,8 @@ class _Forward(_Channels):
         self.conn, self.size = conn, size
 
     def message(self, topic: str, schema: str, t: int, data: Mapping[str, Any]) -> None:
-        self.conn.send(("message", topic, schema, t, dict(data)))
+        with _whole():  # never half a message in the pipe
+            self.conn.send(("message", topic, schema, t, dict(data)))
 
 
 def runtime_child(fd: int) -> None:

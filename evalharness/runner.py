@@ -278,7 +278,8 @@ def _runtime_of(cfg: RunConfig) -> Any:
         return None
     from evalharness.runtime import get_runtime
 
-    # with --executor ray each actor finds the runtime on its own node (the same path there)
+    if cfg.executor == "ray":  # each actor finds the runtime on its own node, not here
+        return None
     return get_runtime(name).require(f"the {cfg.scenario.adapter} suite")
 
 
@@ -290,6 +291,32 @@ def _reads_images(policy: str) -> bool:
     from evalharness.policies.loader import resolve_policy
 
     return bool(getattr(resolve_policy(policy), "needs_images", True))
+
+
+def check_ignored_options(cfg: RunConfig) -> None:
+    """Refuse an option that would do nothing in this run, rather than silently run otherwise
+    than the user asked (say, locally when a cluster address was given)."""
+    defaults = RunConfig(cfg.policy, cfg.scenario, cfg.out)
+    remote = cfg.policy.startswith("remote:")
+    served = cfg.policy_service or (
+        adapter_runtime(cfg.scenario.adapter) is not None and not remote
+    )
+    if cfg.ray_address is not None and cfg.executor != "ray":
+        raise EvalHarnessError(
+            "--ray-address is the cluster of --executor ray: add --executor ray (or drop"
+            " --ray-address)"
+        )
+    if cfg.policy_gpus != defaults.policy_gpus and not (cfg.executor == "ray" and served):
+        raise EvalHarnessError(
+            "--policy-gpus places the policy service's Ray actor: it needs --executor ray and"
+            " --policy-service"
+        )
+    batching = (cfg.max_batch, cfg.max_wait_ms) != (defaults.max_batch, defaults.max_wait_ms)
+    if batching and not served:
+        raise EvalHarnessError(
+            "--max-batch and --max-wait-ms set the policy service's batching: they need"
+            " --policy-service (a remote: policy batches as its server was started)"
+        )
 
 
 def prepare(cfg: RunConfig) -> PreparedRun:
@@ -311,11 +338,13 @@ def prepare(cfg: RunConfig) -> PreparedRun:
         )
     remote = cfg.policy.startswith("remote:")
     runtime = _runtime_of(cfg)
-    if runtime is not None and not remote and not cfg.policy_service:
+    in_runtime = adapter_runtime(cfg.scenario.adapter) is not None
+    if in_runtime and not remote and not cfg.policy_service:
         # the policy stays in this environment, served to the runtime's workers
         cfg = replace(cfg, policy_service=True)
     if cfg.policy_service and remote:
         raise EvalHarnessError("--policy-service serves a local policy; remote: is served already")
+    check_ignored_options(cfg)
     if remote and (cfg.checkpoint is not None or cfg.policy_args):
         raise EvalHarnessError(
             "a remote policy's checkpoint and arguments are the server's: pass them to"

@@ -196,6 +196,9 @@ def _bad_invocations(tmp_path):
             [*run, "--trial-timeout", "-1"],
             [*run, "--trial-timeout", "nan"],
             [*run, "--max-errors", "-1"],
+            [*run, "--ray-address", "127.0.0.1:6379"],  # no --executor ray: refused, not local
+            [*run, "--policy-gpus", "1"],
+            [*run, "--max-batch", "4"],
             [*run, "--seed", "-5"],
             [*run, "--trials", "x"],
             [*run, "-o", unwritable],
@@ -383,6 +386,15 @@ def _bad_invocations(tmp_path):
                 str(tmp_path / "r.mcap"),
                 "--trial-timeout",
                 "nan",
+            ],
+            [
+                "replay",
+                str(good),
+                "--all",
+                "-o",
+                str(tmp_path / "r.mcap"),
+                "--trial-timeout",
+                "1e300",
             ],
         ],
         "serve": [
@@ -1085,3 +1097,25 @@ def test_data_flows_one_way_record_analysis_report():
                 names = [a.name for a in node.names]
             offenders += [f"{path.name}: {n}" for n in names if n.startswith("evalharness.report")]
     assert offenders == []
+
+
+def test_an_option_that_would_do_nothing_is_refused_not_ignored(tmp_path, cli):
+    """`--ray-address` without `--executor ray` (the run would go local), `--policy-gpus`
+    without a Ray policy service, batching options without a policy service: exit 2 naming
+    the missing option, before any trial, in `run` and in the studies that share the options."""
+    out = tmp_path / "x.mcap"
+    base = ["--policy", "plugin:oracle", "--suite", "smoke", "--quiet"]
+    cases = [
+        (["run", *base, "-o", str(out), "--ray-address", "127.0.0.1:6379"], "add --executor ray"),
+        (["run", *base, "-o", str(out), "--policy-gpus", "1"], "needs --executor ray and"),
+        (["run", *base, "-o", str(out), "--max-wait-ms", "5"], "they need --policy-service"),
+        (
+            ["variance", *base, "--repeats", "2", "--out-dir", str(tmp_path / "v"),
+             "--ray-address", "127.0.0.1:6379"],
+            "add --executor ray",
+        ),
+    ]  # fmt: skip
+    for args, message in cases:
+        proc = cli(*args)
+        assert proc.returncode == 2 and message in proc.stderr, (args, proc.stderr)
+    assert not out.exists() and not (tmp_path / "v").exists()

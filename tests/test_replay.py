@@ -373,7 +373,7 @@ def test_recorded_errors_and_timeouts_are_replayed_not_counted_as_unreproducible
     assert "code differs" not in proc.stderr  # the same file plugin: no warning
     assert f"{key}: not compared, recorded error (RuntimeError: flaky infrastructure" in proc.stdout
     assert "replayed ok, success=" in proc.stdout
-    assert "replayed 2 trials: 1 reproduced, 1 recorded as error or timeout not compared" in (
+    assert "replayed 2 trials: 1 reproduced, 1 not compared (an error or a timeout)" in (
         proc.stdout
     )
     assert list(read_run(tmp_path / "flaky-replay.mcap").trials["status"]) == ["ok", "ok"]
@@ -383,6 +383,20 @@ def test_recorded_errors_and_timeouts_are_replayed_not_counted_as_unreproducible
     assert proc.returncode == 0, proc.stderr
     assert f"{key}: reproduced (error, success=False, 0 steps)" in proc.stdout
     assert "replayed 1 trials: all reproduced" in proc.stdout
+    # the same error status from another cause (here the record says a worker died) is not
+    # the same failure: a mismatch on the error's kind
+    run = read_run(raising)
+    other = tmp_path / "other-error.mcap"
+    with RunWriter(other, run.info, run.scenario_text, run.manifest) as writer:
+        for data in run.records:
+            died = {**data, "error": "worker process died (exit code -11)"}
+            writer.write_decoded(died if data["status"] == "error" else data)
+    proc = cli("replay", str(other), "--trial", key, "-o", str(tmp_path / "other-replay.mcap"))
+    assert proc.returncode == 4, proc.stderr
+    assert (
+        f"{key}: error recorded 'worker process died (exit code -11)', replayed 'RuntimeError'"
+        in (proc.stderr)
+    )
 
     hanging = record("Hang", "--trial-timeout", "3")
     out = tmp_path / "hang-replay.mcap"
@@ -392,3 +406,41 @@ def test_recorded_errors_and_timeouts_are_replayed_not_counted_as_unreproducible
     replayed = read_run(out).records
     assert [r["status"] for r in replayed] == ["timeout"]
     assert replayed[0]["error"] == "trial exceeded --trial-timeout 3.0s"
+
+
+def test_a_replay_timeout_through_a_server_leaves_the_next_trial_intact(tmp_path, cli):
+    """`replay --trial-timeout` stopping a trial mid-request to a policy server: that trial is
+    shown as timed out (not compared: the wall clock's status), its connection is dropped, and
+    the next trial, on a new connection and a new env, reproduces its recorded outcome."""
+    from test_service import TOKEN, Serve
+
+    scenario = tmp_path / "mw.toml"
+    scenario.write_text(SCENARIO.replace("episodes = 3\ntrials = 1", "episodes = 1\ntrials = 3"))
+    # 6 s over one act: a 4.5 s timeout stops it; the next trial waits for the server to finish
+    # that act (1.5 s), then runs in well under 3 s
+    policy = ["--policy", f"{FAULTS}:SlowOnce", "--policy-arg", 'task="reach-v3"']
+    policy += ["--policy-arg", "delay=6.0"]
+    run_file = tmp_path / "run.mcap"
+    proc = cli("run", *policy, "--suite", str(scenario), "-o", str(run_file), "--workers", "1")
+    assert proc.returncode == 0, proc.stderr
+    slow, after = "replay-mw/reach-v3/0/1", "replay-mw/reach-v3/0/2"
+    env = {"EVALHARNESS_TOKEN": TOKEN}
+    with Serve(*policy) as server:
+        out = tmp_path / "replay.mcap"
+        proc = cli(
+            "replay", str(run_file), "--trial", slow, "--trial", after, "--trial-timeout", "4.5",
+            "-o", str(out), "--policy", server.spec, env=env,
+        )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    assert f"{slow}: not compared, the replay timed out (trial exceeded --trial-timeout" in (
+        proc.stdout
+    )
+    assert f"{after}: reproduced" in proc.stdout
+    from evalharness.record.reader import trial_key_string
+
+    recorded = {trial_key_string(r): r for r in read_run(run_file).records}
+    replayed = {trial_key_string(r): r for r in read_run(out).records}
+    assert replayed[slow]["status"] == "timeout" and recorded[slow]["status"] == "ok"
+    assert {k: replayed[after][k] for k in ("status", "success", "steps", "stages")} == {
+        k: recorded[after][k] for k in ("status", "success", "steps", "stages")
+    }

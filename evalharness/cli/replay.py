@@ -69,10 +69,11 @@ from evalharness.cli.options import FiniteFloatRange
 )
 @click.option(
     "--trial-timeout",
-    type=FiniteFloatRange(min=0, min_open=True),
+    type=FiniteFloatRange(min=0, min_open=True, max=1e7),
     default=None,
     metavar="SECONDS",
-    help="Record a replayed trial that runs longer as 'timeout' (as `run` does).",
+    help="Stop a replayed trial still running after SECONDS (at its next Python instruction;"
+    " not inside one hung C call) and record it as 'timeout'.",
 )
 def replay(
     run_file: Path,
@@ -95,8 +96,9 @@ def replay(
 
     Exit code 4 when a replayed outcome differs from the recorded one (each difference is
     listed): the trial is not reproducible with this code and machine. A trial recorded as
-    error or timeout that replays otherwise is shown, not compared: its recorded status came
-    from the infrastructure or the wall clock, which the trial's key does not fix."""
+    error or timeout that replays otherwise, or whose replay times out, is shown, not compared:
+    that status came from the infrastructure or the wall clock, which the trial's key does not
+    fix."""
     from evalharness.errors import EvalHarnessError
 
     if sum((bool(keys), failures, every)) != 1:
@@ -210,17 +212,15 @@ def replay(
         }
 
         def report(record: object, mismatches: list[Any], was: Mapping[str, Any]) -> None:
-            from evalharness.replay import compared
+            from evalharness.replay import compared, not_compared_reason
             from evalharness.rollout import TrialRecord
 
             assert isinstance(record, TrialRecord)
             key = f"{record.key}" + (f"#{record.repeat}" if record.repeat else "")
             what = f"{record.status}, success={record.success}, {record.steps} steps"
             if not compared(was, record):
-                click.echo(
-                    f"{key}: not compared, recorded {was['status']} ({was.get('error')});"
-                    f" replayed {what}"
-                )
+                reason = not_compared_reason(was, record)
+                click.echo(f"{key}: not compared, {reason}; replayed {what}")
                 return
             verdict = "reproduced" if not mismatches else "MISMATCH"
             click.echo(f"{key}: {verdict} ({what})")
@@ -261,6 +261,6 @@ def replay(
     verdict = (
         "all reproduced"
         if not skipped
-        else f"{n - skipped} reproduced, {skipped} recorded as error or timeout not compared"
+        else f"{n - skipped} reproduced, {skipped} not compared (an error or a timeout)"
     )
     click.echo(f"replayed {n} trials: {verdict}; wrote {out} ({channels})")

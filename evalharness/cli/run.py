@@ -45,12 +45,12 @@ def make_config(
 ) -> RunConfig:
     """Parse the options `run`, `sweep` and `variance` share into a RunConfig."""
     from evalharness.policies.loader import parse_policy_args
-    from evalharness.runner import RunConfig, default_out
+    from evalharness.runner import RunConfig, check_ignored_options, default_out
     from evalharness.scenarios import load_scenario
 
     scenario = load_scenario(suite).narrow(split_tasks(tasks), episodes, trials, seed)
     args = parse_policy_args(policy_args)
-    return RunConfig(
+    cfg = RunConfig(
         policy=policy_spec,
         policy_args=args,
         checkpoint=checkpoint,
@@ -59,6 +59,8 @@ def make_config(
         command=shlex.join(["evalharness", *sys.argv[1:]]),
         **settings,
     )
+    check_ignored_options(cfg)  # before a study creates its directory
+    return cfg
 
 
 @click.command(epilog=exit_codes(0, 2, 3, 130))

@@ -162,7 +162,14 @@ class _RuntimeChild:
         self.process = RuntimeProcess(runtime, theirs, spec)
         self.process.start()
         theirs.close()
-        kind, value = self._receive()
+        try:
+            kind, value = self.conn.recv()
+        except (EOFError, OSError):  # an actor that cannot start says why (not a lost node)
+            self.process.join(10)
+            raise EvalHarnessError(
+                f"the {runtime_name} runtime's simulator process on {_node_name()} exited at"
+                f" start (exit code {self.process.exitcode})"
+            ) from None
         if kind == "fatal":
             raise EvalHarnessError(value)
 

@@ -35,6 +35,7 @@ module, _, function = sys.argv[3].partition(":")
 getattr(importlib.import_module(module), function)(int(sys.argv[2]))
 """
 CHILD_MAIN = "evalharness.executors.runtime_worker:child_main"
+PARENT_ENV = "EVALHARNESS_PARENT_PID"
 
 
 def child_main(fd: int) -> None:
@@ -52,7 +53,7 @@ def _exit_with_parent(period: float = 1.0) -> None:
     import threading
     import time
 
-    parent = os.getppid()
+    parent = int(os.environ.get(PARENT_ENV) or os.getppid())  # the spawner, even if gone already
 
     def watch() -> None:
         while os.getppid() == parent:
@@ -86,7 +87,7 @@ class RuntimeProcess:
             [str(self.runtime.python), "-I", "-c", BOOT, package, str(fd), self.entry],
             stdin=subprocess.PIPE,
             pass_fds=(fd,),
-            env=self.runtime.environ(),
+            env={**self.runtime.environ(), PARENT_ENV: str(os.getpid())},
         )
         assert self.popen.stdin is not None
         try:
