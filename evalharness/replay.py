@@ -25,7 +25,6 @@ import base64
 import io
 import json
 import math
-import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -209,23 +208,26 @@ def compared(recorded: Mapping[str, Any], replayed: TrialRecord) -> bool:
     """Whether the replayed outcome is checked against the recorded one. Not when the recorded
     trial ended in error or timeout and its replay otherwise: that status was not an outcome of
     the trial (a worker, the network or the wall clock failed it, none of which its key fixes),
-    and the replay says what the trial does. Nor when the replay timed out (--trial-timeout: the
-    wall clock again). A recorded error that replays as an error is compared, its exception
-    type included (a policy raising on that observation fails the same way every time)."""
-    if replayed.status == TIMEOUT and recorded["status"] != TIMEOUT:
-        return False
+    and the replay says what the trial does. A recorded error that replays as an error is
+    compared, its exception type included (a policy raising on that observation fails the same
+    way every time)."""
     return recorded["status"] not in (ERROR, TIMEOUT) or replayed.status == recorded["status"]
 
 
-def not_compared_reason(recorded: Mapping[str, Any], replayed: TrialRecord) -> str:
-    if replayed.status == TIMEOUT and recorded["status"] != TIMEOUT:
-        return f"the replay timed out ({replayed.error})"
+def not_compared_reason(recorded: Mapping[str, Any]) -> str:
     return f"recorded {recorded['status']} ({recorded.get('error')})"
 
 
 def _error_kind(error: str | None) -> str | None:
-    """The exception type of a trial's error text ("RuntimeError: ... (at file:line)")."""
-    return None if error is None else error.partition(":")[0]
+    """The exception type of a trial's error text ("RuntimeError: ... (at file:line)"); for a
+    served policy, the type the server reported ("RemoteError: ValueError: ..."), so that a run
+    with `--policy-service` and a replay in-process compare alike."""
+    if error is None:
+        return None
+    kind, _, rest = error.partition(": ")
+    if kind == "RemoteError" and rest:
+        kind = rest.partition(": ")[0]
+    return kind.partition(" (at ")[0]
 
 
 def compare_outcome(recorded: Mapping[str, Any], replayed: TrialRecord) -> list[Mismatch]:
@@ -361,9 +363,7 @@ class _Channels:
             if schema not in self.schemas:
                 self.schemas[schema] = self.writer.register_schema(schema, SCHEMAS[schema])
             channel = self.ids[topic] = self.writer.register_channel(topic, self.schemas[schema])
-        payload = json.dumps(data).encode()
-        with _whole():  # the MCAP writer's chunk and index stay consistent
-            self.writer.add_message(channel, t, payload)
+        self.writer.add_message(channel, t, json.dumps(data).encode())
 
     def values(self, topic: str, t: int, step: int, values: Any) -> None:
         vals = [float(v) if math.isfinite(float(v)) else 0.0 for v in np.asarray(values).ravel()]
@@ -422,7 +422,6 @@ def replay(
     runtime: Any = None,
     needs_images: bool = True,
     token: str | None = None,
-    trial_timeout: float | None = None,
 ) -> ReplayResult:
     """Replay `chosen` (recorded trials of `run`, in `plan`: `planned_trials(run)`) with
     `policy` on `suite`, writing `out`. With `runtime` (an installed `evalharness.runtime`
@@ -430,8 +429,7 @@ def replay(
     that interpreter, `policy` is then the spec of a policy server ("remote:HOST:PORT", its
     `token`) and the child streams every channel message back to be written here;
     `needs_images` (the policy reads cameras) decides, as in `run`, whether the runtime's env
-    renders them. A trial that runs longer than `trial_timeout` seconds is recorded as
-    "timeout", as in `run`; `on_trial(record, mismatches, recorded)` after each trial."""
+    renders them. `on_trial(record, mismatches, recorded)` after each trial."""
     from evalharness.record.reader import trial_key_string
     from evalharness.record.writer import RunWriter
 
@@ -455,7 +453,7 @@ def replay(
             else:
                 mismatches = []
                 result.not_compared.append(key)
-                verdict = f"not compared: {not_compared_reason(recorded, record)}"
+                verdict = f"not compared: {not_compared_reason(recorded)}"
             channels.log(end, f"{key}: {record.status}, success={record.success}; {verdict}")
             writer.write(record, log_time=end)
             result.replayed.append(record)
@@ -475,7 +473,6 @@ def replay(
                     channels,
                     cameras,
                     lambda i, record, end: finish(chosen[i], record, end),
-                    trial_timeout,
                 )
             else:
                 served = (policy, token)
@@ -489,7 +486,6 @@ def replay(
                     cameras,
                     needs_images,
                     finish,
-                    trial_timeout,
                 )
         finally:
             writer.add_metadata(
@@ -511,12 +507,10 @@ def replay_trials(
     channels: _Channels,
     cameras: Sequence[str],
     on_record: Callable[[int, TrialRecord, int], None],
-    trial_timeout: float | None = None,
 ) -> None:
     """Run each trial through `rollout.run_trial` with a recorder writing to `channels` (one env
     per task and options, the MAX_ENVS last used kept: a LIBERO env holds ~300 MB);
-    `on_record(index, record, end_ns)` after each. A trial still running after `trial_timeout`
-    seconds is stopped and recorded as "timeout". The timeline: each trial on simulation time,
+    `on_record(index, record, end_ns)` after each. The timeline: each trial on simulation time,
     starting on the whole second after the last."""
     envs: dict[tuple[str, str], Any] = {}
     base_ns = 0
@@ -543,28 +537,8 @@ def replay_trials(
                 _check_cameras(env, cameras)
             key = key_string(trial.key, trial.repeat)
             recorder = _Recorder(channels, env, key, base_ns, cameras)
-            started = time.perf_counter()
             try:
-                with _Deadline(trial_timeout):
-                    record = run_trial(trial, env, policy, adapter, observer=recorder)
-            except _TimedOut:
-                # stopped anywhere: a served policy's connection may hold a reply not yet read
-                # (drop it: the next trial connects again), the env may be mid-step (build a
-                # new one for the next trial of its task, as `run` gives it a new worker)
-                for name in ("abandon", "abort"):
-                    release = getattr(policy, name, None)
-                    if callable(release):
-                        try:
-                            release()
-                        except Exception:
-                            pass
-                        break
-                try:
-                    envs.pop(env_key).close()
-                except Exception:
-                    pass
-                reason = f"trial exceeded --trial-timeout {trial_timeout}s"
-                record = TrialRecord.failed(trial, TIMEOUT, reason, time.perf_counter() - started)
+                record = run_trial(trial, env, policy, adapter, observer=recorder)
             finally:
                 recorder.close()
             end = max(recorder.last_ns, base_ns)
@@ -576,68 +550,6 @@ def replay_trials(
                 env.close()
             except Exception:
                 pass
-
-
-class _TimedOut(BaseException):
-    """Raised in the main thread by `_Deadline`'s alarm (a BaseException: `run_trial` turns
-    every Exception into the trial's error record)."""
-
-
-class _Deadline:
-    """SIGALRM after `seconds` (none: no limit), then every second until the block ends,
-    raising `_TimedOut` wherever the main thread then runs Python code: a policy waiting on its
-    server, a step loop (one that swallows an interrupt gets the next). A hang inside one C call
-    (a renderer's initialization, say) is not interrupted; Ctrl-C stops it. Writes that must not
-    be cut in half run inside `_whole()`, where the alarm waits."""
-
-    active: _Deadline | None = None  # the armed deadline, if any
-
-    def __init__(self, seconds: float | None) -> None:
-        self.seconds = seconds
-        self.armed = self.done = False
-
-    def __enter__(self) -> None:
-        import signal
-        import threading
-
-        if self.seconds is None or threading.current_thread() is not threading.main_thread():
-            return
-        self.previous = signal.signal(signal.SIGALRM, self._expired)
-        signal.setitimer(signal.ITIMER_REAL, self.seconds, 1.0)
-        self.armed = True
-        _Deadline.active = self
-
-    def _expired(self, signum: int, frame: Any) -> None:
-        if not self.done:
-            raise _TimedOut
-
-    def __exit__(self, *exc: object) -> None:
-        import signal
-
-        if self.armed:
-            self.done = True  # first: an alarm from here on is ignored
-            signal.setitimer(signal.ITIMER_REAL, 0)
-            signal.signal(signal.SIGALRM, self.previous)
-            self.armed = False
-            _Deadline.active = None
-
-
-class _whole:
-    """A block the deadline's alarm does not cut: a message written to the replay file or sent
-    to the parent (SIGALRM is blocked meanwhile and delivered after it)."""
-
-    def __enter__(self) -> None:
-        import signal
-
-        self.blocked = _Deadline.active is not None
-        if self.blocked:
-            signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGALRM})
-
-    def __exit__(self, *exc: object) -> None:
-        import signal
-
-        if self.blocked:
-            signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGALRM})
 
 
 RUNTIME_ENTRY = "evalharness.replay:runtime_child"
@@ -653,7 +565,6 @@ def _replay_in_runtime(
     cameras: Sequence[str],
     needs_images: bool,
     finish: Callable[[Mapping[str, Any], TrialRecord, int], None],
-    trial_timeout: float | None = None,
 ) -> None:
     """The trials in a child of the runtime's interpreter (it loads this evalharness), which
     sends back ("message", topic, schema, t, data) for every channel message, ("trial", index,
@@ -671,7 +582,6 @@ def _replay_in_runtime(
         "cameras": list(cameras),
         "camera_size": channels.size,
         "needs_images": needs_images,
-        "trial_timeout": trial_timeout,
     }
     child = RuntimeProcess(runtime, theirs, spec, entry=RUNTIME_ENTRY)
     child.start()
@@ -740,8 +650,7 @@ class _Forward(_Channels):
         self.conn, self.size = conn, size
 
     def message(self, topic: str, schema: str, t: int, data: Mapping[str, Any]) -> None:
-        with _whole():  # never half a message in the pipe
-            self.conn.send(("message", topic, schema, t, dict(data)))
+        self.conn.send(("message", topic, schema, t, dict(data)))
 
 
 def runtime_child(fd: int) -> None:
@@ -754,8 +663,11 @@ def runtime_child(fd: int) -> None:
     from evalharness.suites import load_adapter
 
     # the parent handles Ctrl-C (sent to the whole process group) and closes the pipe: this
-    # process then stops at its next message, quietly
+    # process then stops at its next message, quietly; if the parent is killed, it exits too
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    from evalharness.executors.runtime_worker import exit_with_parent
+
+    exit_with_parent()
     spec = json.loads(sys.stdin.read())
     conn = Connection(fd)
     try:
@@ -778,7 +690,6 @@ def runtime_child(fd: int) -> None:
             channels,
             spec["cameras"],
             lambda i, record, end: conn.send(("trial", i, record, end)),
-            spec.get("trial_timeout"),
         )
         conn.send(("done",))
     except (BrokenPipeError, EOFError, ConnectionResetError):

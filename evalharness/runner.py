@@ -278,8 +278,8 @@ def _runtime_of(cfg: RunConfig) -> Any:
         return None
     from evalharness.runtime import get_runtime
 
-    if cfg.executor == "ray":  # each actor finds the runtime on its own node, not here
-        return None
+    # with --executor ray, each actor finds the runtime on its own node too; the driver's gives
+    # the versions the run file records
     return get_runtime(name).require(f"the {cfg.scenario.adapter} suite")
 
 

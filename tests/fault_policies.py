@@ -61,21 +61,6 @@ class Slow(OraclePolicy):
         return super().act(obs)
 
 
-class SlowOnce(_Faulty):
-    """Takes `delay` seconds over one act() of the target trial (once per process), then goes
-    on normally: a trial that a short --trial-timeout stops mid-request."""
-
-    def __init__(self, checkpoint=None, delay=3.0, **kwargs):
-        super().__init__(checkpoint, **kwargs)
-        self.delay, self.slept = delay, False
-
-    def act(self, obs):
-        if self.hit and not self.slept:
-            self.slept = True
-            time.sleep(self.delay)
-        return super().act(obs)
-
-
 class Flaky(_Faulty):
     """Raises in act() of the target trial while the file named by $EVALHARNESS_TEST_FAULT
     exists: a fault that goes away without any change to the policy's code or arguments (an

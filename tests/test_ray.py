@@ -475,19 +475,14 @@ def runtime_processes() -> list[int]:
 
 def test_libero_on_ray_gives_the_local_outcomes(cluster, tmp_path):
     """A LIBERO suite with --executor ray: each simulator actor runs its trials in a child of
-    the libero runtime's interpreter on its node (the driver has none here), the policy served
-    by a Ray actor (implied, as locally); the outcomes are the local executor's and no runtime
-    process outlives the run."""
+    the libero runtime's interpreter on its node, the policy served by a Ray actor (implied, as
+    locally); the outcomes are the local executor's and no runtime process outlives the run."""
     sc = tmp_path / "libero-ray.toml"
     sc.write_text(LIBERO_SCENARIO)
     policy = ["--policy", "plugin:oracle", "--policy-arg", "noise_std=0.3", "--suite", str(sc)]
     local, remote = tmp_path / "local.mcap", tmp_path / "ray.mcap"
     assert run(*policy, "--workers", "2", "-o", str(local)).returncode == 0
-    elsewhere = {"EVALHARNESS_RUNTIMES": str(tmp_path / "none")}  # the driver needs no runtime
-    proc = run(
-        *policy, "-o", str(remote), "--executor", "ray", "--ray-address", cluster.address,
-        env=elsewhere,
-    )  # fmt: skip
+    proc = run(*policy, "-o", str(remote), "--executor", "ray", "--ray-address", cluster.address)
     assert proc.returncode == 0, proc.stderr
     assert outcomes(remote) == outcomes(local) and len(outcomes(local)) == 4
     done = read_run(remote)

@@ -342,27 +342,27 @@ FAULTS = str(Path(__file__).with_name("fault_policies.py"))
 def test_recorded_errors_and_timeouts_are_replayed_not_counted_as_unreproducible(tmp_path, cli):
     """A trial recorded as error by a fault that has since gone (Flaky: an infrastructure
     failure) replays normally and is shown, not compared (exit 0); an error the policy raises
-    on that trial every time is replayed as that error and compared (reproduced); a trial that
-    hangs, recorded as timeout by `run --trial-timeout`, is stopped by `replay --trial-timeout`
-    and reproduces its timeout."""
+    on that trial every time is replayed as that error and compared (reproduced), and with
+    another exception type recorded it is a mismatch; a trial recorded as timeout by `run
+    --trial-timeout` (a slow policy) replays to its end and is shown, not compared."""
     scenario = tmp_path / "mw.toml"
     scenario.write_text(SCENARIO.replace("episodes = 3\ntrials = 1", "episodes = 1\ntrials = 2"))
     flag = tmp_path / "fault-on"
     flag.write_text("")
     key = "replay-mw/reach-v3/0/1"
 
-    def record(name: str, *extra: str, env: dict | None = None) -> Path:
+    def record(name: str, env: dict | None = None) -> Path:
         out = tmp_path / f"{name}.mcap"
         proc = cli(
             "run", "--policy", f"{FAULTS}:{name}", "--suite", str(scenario), "-o", str(out),
-            "--workers", "1", *extra, env=env,
+            "--workers", "1", env=env,
         )  # fmt: skip
         assert proc.returncode == 0, proc.stderr
         trials = read_run(out).trials
         status = dict(zip(trials["key"], trials["status"], strict=True))
         assert status == {
             "replay-mw/reach-v3/0/0": "ok",
-            key: "error" if extra == () else "timeout",
+            key: "error",
         }
         return out
 
@@ -398,49 +398,17 @@ def test_recorded_errors_and_timeouts_are_replayed_not_counted_as_unreproducible
         in (proc.stderr)
     )
 
-    hanging = record("Hang", "--trial-timeout", "3")
-    out = tmp_path / "hang-replay.mcap"
-    proc = cli("replay", str(hanging), "--trial", key, "--trial-timeout", "3", "-o", str(out))
+    slow = tmp_path / "slow.mcap"  # 40 steps of 0.1 s: every trial times out, the run exits 3
+    proc = cli(
+        "run", "--policy", f"{FAULTS}:Slow", "--policy-arg", "delay=0.1", "--suite", str(scenario),
+        "-o", str(slow), "--workers", "1", "--trial-timeout", "1.5",
+    )  # fmt: skip
+    assert proc.returncode == 3, proc.stderr
+    assert set(read_run(slow).trials["status"]) == {"timeout"}
+    out = tmp_path / "slow-replay.mcap"
+    proc = cli("replay", str(slow), "--trial", key, "-o", str(out))
     assert proc.returncode == 0, proc.stderr
-    assert f"{key}: reproduced (timeout, success=False, 0 steps)" in proc.stdout
-    replayed = read_run(out).records
-    assert [r["status"] for r in replayed] == ["timeout"]
-    assert replayed[0]["error"] == "trial exceeded --trial-timeout 3.0s"
-
-
-def test_a_replay_timeout_through_a_server_leaves_the_next_trial_intact(tmp_path, cli):
-    """`replay --trial-timeout` stopping a trial mid-request to a policy server: that trial is
-    shown as timed out (not compared: the wall clock's status), its connection is dropped, and
-    the next trial, on a new connection and a new env, reproduces its recorded outcome."""
-    from test_service import TOKEN, Serve
-
-    scenario = tmp_path / "mw.toml"
-    scenario.write_text(SCENARIO.replace("episodes = 3\ntrials = 1", "episodes = 1\ntrials = 3"))
-    # 6 s over one act: a 4.5 s timeout stops it; the next trial waits for the server to finish
-    # that act (1.5 s), then runs in well under 3 s
-    policy = ["--policy", f"{FAULTS}:SlowOnce", "--policy-arg", 'task="reach-v3"']
-    policy += ["--policy-arg", "delay=6.0"]
-    run_file = tmp_path / "run.mcap"
-    proc = cli("run", *policy, "--suite", str(scenario), "-o", str(run_file), "--workers", "1")
-    assert proc.returncode == 0, proc.stderr
-    slow, after = "replay-mw/reach-v3/0/1", "replay-mw/reach-v3/0/2"
-    env = {"EVALHARNESS_TOKEN": TOKEN}
-    with Serve(*policy) as server:
-        out = tmp_path / "replay.mcap"
-        proc = cli(
-            "replay", str(run_file), "--trial", slow, "--trial", after, "--trial-timeout", "4.5",
-            "-o", str(out), "--policy", server.spec, env=env,
-        )  # fmt: skip
-    assert proc.returncode == 0, proc.stderr
-    assert f"{slow}: not compared, the replay timed out (trial exceeded --trial-timeout" in (
+    assert f"{key}: not compared, recorded timeout (trial exceeded --trial-timeout 1.5s" in (
         proc.stdout
     )
-    assert f"{after}: reproduced" in proc.stdout
-    from evalharness.record.reader import trial_key_string
-
-    recorded = {trial_key_string(r): r for r in read_run(run_file).records}
-    replayed = {trial_key_string(r): r for r in read_run(out).records}
-    assert replayed[slow]["status"] == "timeout" and recorded[slow]["status"] == "ok"
-    assert {k: replayed[after][k] for k in ("status", "success", "steps", "stages")} == {
-        k: recorded[after][k] for k in ("status", "success", "steps", "stages")
-    }
+    assert [r["status"] for r in read_run(out).records] == ["ok"]

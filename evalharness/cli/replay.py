@@ -15,7 +15,6 @@ from typing import Any
 import click
 
 from evalharness.cli import exit_codes
-from evalharness.cli.options import FiniteFloatRange
 
 
 @click.command(epilog=exit_codes(0, 2, 3, 4, 130))
@@ -67,14 +66,6 @@ from evalharness.cli.options import FiniteFloatRange
     show_default=True,
     help="Camera frame width and height in pixels.",
 )
-@click.option(
-    "--trial-timeout",
-    type=FiniteFloatRange(min=0, min_open=True, max=1e7),
-    default=None,
-    metavar="SECONDS",
-    help="Stop a replayed trial still running after SECONDS (at its next Python instruction;"
-    " not inside one hung C call) and record it as 'timeout'.",
-)
 def replay(
     run_file: Path,
     keys: tuple[str, ...],
@@ -86,7 +77,6 @@ def replay(
     policy_spec: str | None,
     cameras: str | None,
     camera_size: int,
-    trial_timeout: float | None,
 ) -> None:
     """Re-execute trials of RUN.mcap from what it records (scenario, seeds, policy, checkpoint
     and its digest), check that each replayed outcome (status, success, steps, stages) is the
@@ -96,9 +86,8 @@ def replay(
 
     Exit code 4 when a replayed outcome differs from the recorded one (each difference is
     listed): the trial is not reproducible with this code and machine. A trial recorded as
-    error or timeout that replays otherwise, or whose replay times out, is shown, not compared:
-    that status came from the infrastructure or the wall clock, which the trial's key does not
-    fix."""
+    error or timeout that replays otherwise is shown, not compared: that status came from the
+    infrastructure or the wall clock, which the trial's key does not fix."""
     from evalharness.errors import EvalHarnessError
 
     if sum((bool(keys), failures, every)) != 1:
@@ -219,7 +208,7 @@ def replay(
             key = f"{record.key}" + (f"#{record.repeat}" if record.repeat else "")
             what = f"{record.status}, success={record.success}, {record.steps} steps"
             if not compared(was, record):
-                reason = not_compared_reason(was, record)
+                reason = not_compared_reason(was)
                 click.echo(f"{key}: not compared, {reason}; replayed {what}")
                 return
             verdict = "reproduced" if not mismatches else "MISMATCH"
@@ -241,7 +230,6 @@ def replay(
             runtime=runtime,
             needs_images=needs_images,
             token=served[1] if served is not None else None,
-            trial_timeout=trial_timeout,
         )
     finally:
         if policy is not None:

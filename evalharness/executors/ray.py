@@ -166,6 +166,8 @@ class _RuntimeChild:
             kind, value = self.conn.recv()
         except (EOFError, OSError):  # an actor that cannot start says why (not a lost node)
             self.process.join(10)
+            self.process.kill()
+            self.process.join()
             raise EvalHarnessError(
                 f"the {runtime_name} runtime's simulator process on {_node_name()} exited at"
                 f" start (exit code {self.process.exitcode})"

@@ -41,19 +41,19 @@ PARENT_ENV = "EVALHARNESS_PARENT_PID"
 def child_main(fd: int) -> None:
     from evalharness.executors.local import WorkerSpec, worker_main
 
-    _exit_with_parent()
+    exit_with_parent()
     spec = WorkerSpec(**json.loads(sys.stdin.read()))
     worker_main(Connection(fd), spec)
 
 
-def _exit_with_parent(period: float = 1.0) -> None:
+def exit_with_parent(period: float = 1.0) -> None:
     """Exit within `period` seconds of the parent's death, even in a trial that hangs: a Ray
     actor killed by the executor (--trial-timeout, a lost node) must not leave its simulator
     running. (Between trials the closed pipe ends the worker anyway.)"""
     import threading
     import time
 
-    parent = int(os.environ.get(PARENT_ENV) or os.getppid())  # the spawner, even if gone already
+    parent = int(os.environ.pop(PARENT_ENV, "") or os.getppid())  # the spawner, even if gone
 
     def watch() -> None:
         while os.getppid() == parent:

@@ -219,13 +219,6 @@ class RemotePolicy:
             except Exception:
                 pass
 
-    def abandon(self) -> None:
-        """The trial was stopped from outside mid-request (a timeout): the connection may hold
-        a reply not yet read, so close it; the next reset connects again (the server ends the
-        trials of a closed connection)."""
-        self._trial = None
-        self.conn.close()
-
     def stats(self) -> dict[str, Any]:
         return self.conn.request({"type": "stats"}, "stats")
 
