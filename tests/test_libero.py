@@ -356,11 +356,13 @@ def test_a_runtime_worker_exits_with_its_parent(runtime, tmp_path):
         text=True,
     )
     assert parent.stdout is not None
-    child = psutil.Process(int(parent.stdout.readline()))
-    time.sleep(3)
-    assert child.is_running() and child.status() != psutil.STATUS_ZOMBIE  # still waiting
-    parent.send_signal(signal.SIGKILL)
-    parent.wait()
+    try:
+        child = psutil.Process(int(parent.stdout.readline()))
+        time.sleep(3)
+        assert child.is_running() and child.status() != psutil.STATUS_ZOMBIE  # still waiting
+    finally:
+        parent.send_signal(signal.SIGKILL)
+        parent.wait()
     deadline = time.monotonic() + 10
     while time.monotonic() < deadline:
         try:

@@ -458,17 +458,19 @@ name = "put_the_bowl_on_the_stove"
 """
 
 
-def runtime_processes() -> list[int]:
-    """Processes of an evalharness runtime's interpreter (LIBERO's simulator workers)."""
+def runtime_processes(since: float) -> list[int]:
+    """Live processes of the libero runtime's interpreter (LIBERO's simulator workers) started
+    after `since` (a time.time())."""
     import psutil
 
     from evalharness.runtime import get_runtime
 
     python = str(get_runtime("libero").python)
     found = []
-    for p in psutil.process_iter(["cmdline", "status"]):
+    for p in psutil.process_iter(["cmdline", "status", "create_time"]):
         cmd = p.info["cmdline"] or []
-        if cmd and cmd[0] == python and p.info["status"] != psutil.STATUS_ZOMBIE:
+        alive = p.info["status"] != psutil.STATUS_ZOMBIE
+        if cmd and cmd[0] == python and alive and p.info["create_time"] >= since:
             found.append(p.pid)
     return found
 
@@ -482,6 +484,7 @@ def test_libero_on_ray_gives_the_local_outcomes(cluster, tmp_path):
     policy = ["--policy", "plugin:oracle", "--policy-arg", "noise_std=0.3", "--suite", str(sc)]
     local, remote = tmp_path / "local.mcap", tmp_path / "ray.mcap"
     assert run(*policy, "--workers", "2", "-o", str(local)).returncode == 0
+    started = time.time()
     proc = run(*policy, "-o", str(remote), "--executor", "ray", "--ray-address", cluster.address)
     assert proc.returncode == 0, proc.stderr
     assert outcomes(remote) == outcomes(local) and len(outcomes(local)) == 4
@@ -490,9 +493,9 @@ def test_libero_on_ray_gives_the_local_outcomes(cluster, tmp_path):
         "policy-service"
     )
     deadline = time.monotonic() + 15
-    while runtime_processes() and time.monotonic() < deadline:
+    while runtime_processes(started) and time.monotonic() < deadline:
         time.sleep(0.5)
-    assert runtime_processes() == []
+    assert runtime_processes(started) == []
 
 
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT], ids=["sigterm", "ctrl-c"])

@@ -343,7 +343,7 @@ def test_recorded_errors_and_timeouts_are_replayed_not_counted_as_unreproducible
     """A trial recorded as error by a fault that has since gone (Flaky: an infrastructure
     failure) replays normally and is shown, not compared (exit 0); an error the policy raises
     on that trial every time is replayed as that error and compared (reproduced), and with
-    another exception type recorded it is a mismatch; a trial recorded as timeout by `run
+    another cause recorded (a worker that died) it is a mismatch; a trial recorded as timeout by `run
     --trial-timeout` (a slow policy) replays to its end and is shown, not compared."""
     scenario = tmp_path / "mw.toml"
     scenario.write_text(SCENARIO.replace("episodes = 3\ntrials = 1", "episodes = 1\ntrials = 2"))
@@ -411,4 +411,22 @@ def test_recorded_errors_and_timeouts_are_replayed_not_counted_as_unreproducible
     assert f"{key}: not compared, recorded timeout (trial exceeded --trial-timeout 1.5s" in (
         proc.stdout
     )
-    assert [r["status"] for r in read_run(out).records] == ["ok"]
+    replayed = read_run(out).records
+    assert [(r["status"], r["steps"]) for r in replayed] == [("ok", 40)]  # 4 s: over the 1.5 s
+
+
+def test_a_served_policys_error_compares_as_the_type_it_carries():
+    """A policy served by `serve` reports its exception as "RemoteError: <Type>: ...": a run
+    with --policy-service and an in-process replay of it (or the reverse) compare by <Type>."""
+    from evalharness.replay import compare_outcome
+    from evalharness.rollout import TrialRecord
+    from evalharness.scenarios import parse_scenario
+
+    trial = parse_scenario(SCENARIO, "mw.toml").trials()[0]
+    served = TrialRecord.failed(trial, "error", "RemoteError: ValueError: bad obs").to_json()
+    here = TrialRecord.failed(trial, "error", "ValueError: bad obs (at policy.py:3)")
+    assert compare_outcome(served, here) == []
+    other = TrialRecord.failed(trial, "error", "KeyError: 'x' (at policy.py:5)")
+    assert [(m.field, m.recorded, m.replayed) for m in compare_outcome(served, other)] == [
+        ("error", "ValueError", "KeyError")
+    ]

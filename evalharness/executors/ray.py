@@ -173,6 +173,7 @@ class _RuntimeChild:
                 f" start (exit code {self.process.exitcode})"
             ) from None
         if kind == "fatal":
+            self.close()
             raise EvalHarnessError(value)
 
     def _receive(self) -> tuple[str, Any]:
