@@ -338,8 +338,7 @@ def prepare(cfg: RunConfig) -> PreparedRun:
         )
     remote = cfg.policy.startswith("remote:")
     runtime = _runtime_of(cfg)
-    in_runtime = adapter_runtime(cfg.scenario.adapter) is not None
-    if in_runtime and not remote and not cfg.policy_service:
+    if runtime is not None and not remote and not cfg.policy_service:
         # the policy stays in this environment, served to the runtime's workers
         cfg = replace(cfg, policy_service=True)
     if cfg.policy_service and remote:

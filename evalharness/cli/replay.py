@@ -105,7 +105,14 @@ def replay(
     from evalharness.outputs import ensure_dir
     from evalharness.policies.loader import build_policy, close_quietly, policy_identity
     from evalharness.record.reader import read_run
-    from evalharness.replay import ReplayMismatch, check_policy, planned_trials, select
+    from evalharness.replay import (
+        ReplayMismatch,
+        check_policy,
+        compared,
+        not_compared_reason,
+        planned_trials,
+        select,
+    )
     from evalharness.replay import replay as do_replay
     from evalharness.suites import adapter_runtime, load_adapter
 
@@ -201,7 +208,6 @@ def replay(
         }
 
         def report(record: object, mismatches: list[Any], was: Mapping[str, Any]) -> None:
-            from evalharness.replay import compared, not_compared_reason
             from evalharness.rollout import TrialRecord
 
             assert isinstance(record, TrialRecord)
