@@ -24,7 +24,7 @@ from evalharness.record.reader import Run, read_run
 from evalharness.record.reader import trial_key_string as key_string_of
 from evalharness.record.schema import EXECUTION_METADATA, SEQUENTIAL_METADATA
 from evalharness.record.writer import RunWriter, copy_run
-from evalharness.rollout import OK, TrialRecord
+from evalharness.rollout import ERROR, OK, TrialRecord
 from evalharness.scenarios import Scenario, Trial, key_string
 from evalharness.sequential import SequentialMonitor, plan_sequential
 from evalharness.service.local import (
@@ -70,6 +70,27 @@ class RunConfig:
     executor: str = "local"  # or "ray" (executors/ray.py)
     ray_address: str | None = None
     policy_gpus: float = 0.0  # GPUs of the policy service actor (--executor ray)
+    policy_instances: int = 1  # --policy-service, a policy without act_batch: copies served
+    reply_timeout: float | None = None  # a served policy: seconds per reply (None: the default)
+
+
+SERVED_TRIAL_TIMEOUT = 1800.0  # --trial-timeout of a served run that sets none (seconds)
+SERVICE_BREAKER = 3  # trials in a row that cannot reach the policy server: the run stops
+SERVICE_RETRIES = 2  # times one trial is run again after its connection failed
+RETRY = "retry"  # what an on_record callback returns to have its trial run again
+
+
+class ServiceGone(RunFailed):
+    """The policy server is gone (dead, or unreachable for SERVICE_BREAKER trials in a row):
+    exit 3, the trials that met it are not recorded, and the resume command completes the run."""
+
+    resumable = True
+
+
+def service_failure(rec: TrialRecord) -> bool:
+    """Whether a trial ended because the policy server could not be reached (a lost or refused
+    connection, no reply): the infrastructure's fault, not the policy's."""
+    return rec.status == ERROR and (rec.error or "").startswith(("ServiceError:", "Unauthorized:"))
 
 
 __all__ = ["RunFailed", "RunInterrupted"]  # raised by execute(); defined in errors.py
@@ -186,6 +207,7 @@ class PreparedRun:
     previous: Run | None = None
     service: Any = None  # service.local.LocalService or executors.ray.RayService
     monitor: SequentialMonitor | None = None
+    notes: tuple[str, ...] = ()  # what the run chose for the user (printed by the CLI)
 
     def release(self) -> None:
         """Stop the workers and the policy process (when the run will not execute)."""
@@ -317,6 +339,17 @@ def check_ignored_options(cfg: RunConfig) -> None:
             "--max-batch and --max-wait-ms set the policy service's batching: they need"
             " --policy-service (a remote: policy batches as its server was started)"
         )
+    if cfg.policy_instances != 1 and not (served and cfg.executor == "local"):
+        raise EvalHarnessError(
+            "--policy-instances sets how many copies the policy service builds: it needs"
+            " --policy-service and the local executor (a remote: server is started with"
+            " `serve --instances`)"
+        )
+    if cfg.reply_timeout is not None and not (served or remote):
+        raise EvalHarnessError(
+            "--reply-timeout bounds the replies of a served policy: it needs --policy-service"
+            " or a remote: policy"
+        )
 
 
 def prepare(cfg: RunConfig) -> PreparedRun:
@@ -349,6 +382,13 @@ def prepare(cfg: RunConfig) -> PreparedRun:
             "a remote policy's checkpoint and arguments are the server's: pass them to"
             " `evalharness serve`, not to the client"
         )
+    notes: list[str] = []
+    if (remote or cfg.policy_service) and cfg.trial_timeout is None:
+        cfg = replace(cfg, trial_timeout=SERVED_TRIAL_TIMEOUT)
+        notes.append(
+            f"trial timeout: {SERVED_TRIAL_TIMEOUT:g} s, as for every served policy (set"
+            " another with --trial-timeout)"
+        )
     trials = cfg.scenario.trials(cfg.repeat)
     service: Any = None
     executor: Any = None
@@ -369,14 +409,26 @@ def prepare(cfg: RunConfig) -> PreparedRun:
             )
         elif cfg.policy_service:  # the policy is built once, in its own process
             service = start_local_service(
-                cfg.policy, cfg.checkpoint, cfg.policy_args, cfg.max_batch, cfg.max_wait_ms
+                cfg.policy,
+                cfg.checkpoint,
+                cfg.policy_args,
+                cfg.max_batch,
+                cfg.max_wait_ms,
+                cfg.policy_instances,
             )
         if service is not None or remote:
             target = service.spec if service is not None else cfg.policy
             token = service.token if service is not None else os.environ.get(TOKEN_ENV)
             wait = START_TIMEOUT if service is not None else None
             spec = WorkerSpec(
-                cfg.scenario.adapter, target, None, {}, token, wait, _reads_images(cfg.policy)
+                cfg.scenario.adapter,
+                target,
+                None,
+                {},
+                token,
+                wait,
+                _reads_images(cfg.policy),
+                cfg.reply_timeout,
             )
             preload = adapter_modules(cfg.scenario.adapter)
         else:
@@ -400,7 +452,9 @@ def prepare(cfg: RunConfig) -> PreparedRun:
             service.wait_ready()  # the policy loads while the workers start
         # fail fast: in-process, a copy of the policy is built here; a served policy is asked
         try:
-            policy = build_policy(spec.policy, spec.checkpoint, spec.policy_args, spec.token)
+            policy = build_policy(
+                spec.policy, spec.checkpoint, spec.policy_args, spec.token, None, cfg.reply_timeout
+            )
         except ServiceError as exc:
             raise EvalHarnessError(str(exc)) from None
         try:
@@ -408,6 +462,18 @@ def prepare(cfg: RunConfig) -> PreparedRun:
             served = policy.identity if service is not None or remote else None
         finally:
             close_quietly(policy)
+        if served is not None and not served["batching"].get("batched", True):
+            n = int(served["batching"].get("instances") or 1)
+            notes.append(
+                f"the served policy has no act_batch: it runs {n} trial(s) at a time"
+                f" ({'its instances' if n > 1 else 'one instance'}), whatever --workers says;"
+                " in-process, every worker has its own copy"
+                + (
+                    " (--policy-instances N builds N)"
+                    if cfg.policy_service and cfg.executor == "local"
+                    else ""
+                )
+            )
         info = run_info(cfg, suite, served)
         info["command"] = cfg.command or " ".join(sys.argv)
         monitor = None
@@ -447,7 +513,9 @@ def prepare(cfg: RunConfig) -> PreparedRun:
             },
         ]
         info = {**previous.info, "resumes": resumes}
-    prepared = PreparedRun(cfg, todo, info, executor, len(trials), previous, service, monitor)
+    prepared = PreparedRun(
+        cfg, todo, info, executor, len(trials), previous, service, monitor, tuple(notes)
+    )
     if not todo:
         prepared.release()
     return prepared
@@ -482,7 +550,44 @@ def execute(
         if monitor is not None and monitor.decision is not None and unrecorded:
             writer.add_metadata(SEQUENTIAL_METADATA, monitor.decision)
 
-        def record(rec: TrialRecord) -> None:
+        service = prepared.service
+        retry = getattr(prepared.executor, "retries_trials", False)
+        reruns: dict[str, int] = {}
+        unreachable = [0]  # trials in a row that could not reach the policy server
+
+        def gone(reason: str) -> ServiceGone:
+            return ServiceGone(
+                f"the policy server is gone ({reason}); {writer.count} trials are recorded in"
+                f" {cfg.out}, none of them failed because of it; once the server is back, the"
+                " resume command runs the rest"
+            )
+
+        def watch_service() -> None:  # the service process exited: stop at once
+            raise gone(f"the policy service died: {service.gone()}")
+
+        if service is not None and callable(getattr(service, "sentinel", None)):
+            sentinel = service.sentinel()
+            if sentinel is not None:
+                prepared.executor.watch = [(sentinel, watch_service)]
+
+        def record(rec: TrialRecord) -> str | None:
+            if service_failure(rec):
+                why = service.gone(wait=1.0) if callable(getattr(service, "gone", None)) else None
+                if why is not None:
+                    raise gone(f"the policy service died: {why}")
+                unreachable[0] += 1
+                if unreachable[0] >= SERVICE_BREAKER:
+                    raise gone(f"{unreachable[0]} trials in a row could not reach it: {rec.error}")
+                key = key_string(rec.key, rec.repeat)
+                reruns[key] = reruns.get(key, 0) + 1
+                if retry and reruns[key] <= SERVICE_RETRIES:
+                    return RETRY  # not the policy's outcome: run the trial again
+            else:
+                unreachable[0] = 0
+            _record(rec)
+            return None
+
+        def _record(rec: TrialRecord) -> None:
             nonlocal errors
             writer.write(rec)
             records.append(rec)

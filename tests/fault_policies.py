@@ -81,3 +81,10 @@ class Counting(OraclePolicy):
         super().__init__(checkpoint, noise_std=noise_std)
         with open(os.environ["EVALHARNESS_TEST_COUNT"], "a") as fh:
             fh.write(f"{os.getpid()}\n")
+
+
+class CountingPlain(Counting):
+    """Counting, served one trial per instance (its own `act` turns act_batch off)."""
+
+    def act(self, obs):
+        return super().act(obs)

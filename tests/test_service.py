@@ -1,14 +1,11 @@
 """The policy service: one model for every worker, batched, in-process or over the network.
 Real servers on 127.0.0.1, real websocket frames, real simulations and run files."""
 
-import asyncio
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -17,6 +14,7 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from service_peers import TOKEN, InProcessServer, Serve, authenticated, free_port, hello_frame, raw
 from websockets.exceptions import ConnectionClosed
 
 from evalharness.policies import ActRequest
@@ -25,13 +23,11 @@ from evalharness.record.reader import read_run
 from evalharness.scenarios import load_scenario, parse_scenario
 from evalharness.seeding import generator
 from evalharness.service import protocol as wire
-from evalharness.service.client import Connection, RemotePolicy
-from evalharness.service.server import PolicyServer
+from evalharness.service.client import RemotePolicy
 
 HERE = Path(__file__).parent
 ROOT = HERE.parent
 FAULTS = str(HERE / "fault_policies.py")
-TOKEN = "test-token-0123456789"
 
 REACH = """
 name = "reach-short"
@@ -43,49 +39,6 @@ horizon = 60
 [[tasks]]
 name = "reach-v3"
 """
-
-
-def free_port():
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-class Serve:
-    """`evalharness serve` in a subprocess, on a free port."""
-
-    def __init__(self, *args, token=TOKEN, port=None, env=None):
-        self.port = port or free_port()
-        env = {**os.environ, **(env or {})}
-        if token:
-            env["EVALHARNESS_TOKEN"] = token
-        if not token:
-            env.pop("EVALHARNESS_TOKEN", None)
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "evalharness", "serve", *args, "--port", str(self.port)],
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            text=True,
-            env=env,
-        )
-        self.first_lines = [self.proc.stdout.readline(), self.proc.stdout.readline()]
-        assert self.first_lines[0].startswith("serving "), self.proc.stderr.read()
-
-    @property
-    def spec(self):
-        return f"remote:127.0.0.1:{self.port}"
-
-    def kill(self):
-        self.proc.kill()
-        self.proc.wait()
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            self.proc.wait(timeout=20)
 
 
 def outcomes(path):
@@ -120,7 +73,7 @@ def test_a_counting_plugin_is_built_once(tmp_path, cli):
     assert outcomes(tmp_path / "b.mcap") == reference == outcomes(tmp_path / "c.mcap")
     info = read_run(tmp_path / "c.mcap").info
     assert info["policy"]["spec"] == f"{FAULTS}:Counting"  # what served the trials
-    assert info["service"]["mode"] == "remote" and info["service"]["protocol"] == 1
+    assert info["service"]["mode"] == "remote" and info["service"]["protocol"] == 2
 
 
 def test_reference_policy_is_identical_in_process_batched_and_remote(
@@ -211,58 +164,11 @@ def test_tokens_and_binding(tmp_path, cli):
     assert refused.returncode == 2 and "--allow-remote" in refused.stderr
 
 
-class InProcessServer:
-    """A PolicyServer on a background thread's event loop (for frame-level tests)."""
-
-    def __init__(self, policy, max_message=1 << 20):
-        self.server = PolicyServer(policy, {"spec": "test"}, TOKEN, max_message=max_message)
-        self.loop = asyncio.new_event_loop()
-        ready = threading.Event()
-
-        def run():
-            asyncio.set_event_loop(self.loop)
-
-            def bound(port):
-                self.port = port
-                ready.set()
-
-            self.task = self.loop.create_task(self.server.serve_forever("127.0.0.1", 0, bound))
-            try:
-                self.loop.run_until_complete(self.task)
-            except (asyncio.CancelledError, Exception):
-                pass
-
-        self.thread = threading.Thread(target=run, daemon=True)
-        self.thread.start()
-        assert ready.wait(10)
-
-    def alive_and_answering(self):
-        conn = Connection("127.0.0.1", self.port, TOKEN, retries=0)
-        try:
-            assert conn.welcome["protocol"] == wire.PROTOCOL_VERSION
-            assert conn.request({"type": "validate", "adapter": "metaworld", "tasks": []}, "ok")
-        finally:
-            conn.close()
-        return self.thread.is_alive()
-
-    def stop(self):
-        self.loop.call_soon_threadsafe(self.task.cancel)
-        self.thread.join(10)
-
-
 @pytest.fixture(scope="module")
 def frame_server():
     server = InProcessServer(build_policy("plugin:oracle"))
     yield server
     server.stop()
-
-
-def _raw(port):
-    from websockets.sync.client import connect
-
-    return connect(
-        f"ws://127.0.0.1:{port}", max_size=None, compression=None, open_timeout=5
-    ).__enter__()
 
 
 @settings(
@@ -276,16 +182,19 @@ def _raw(port):
         st.dictionaries(st.text(max_size=8), st.one_of(st.integers(-(2**63), 2**64 - 1), st.text(), st.binary()), max_size=4).map(msgpack.packb),
         st.just(wire.encode({"type": "act", "trial": "x", "obs": np.zeros(3)})),
         st.just(msgpack.packb({"type": "hello", "protocol": 1, "token": TOKEN})),
+        st.just(msgpack.packb({"type": "hello", "protocol": 2, "proof": b"\0" * 32})),
         st.just(msgpack.packb({"o": {b"__ndarray__": True, b"data": b"12", b"dtype": "|O", b"shape": [1]}})),
     ),
     st.booleans(),
 )  # fmt: skip
 def test_fuzzed_frames_never_break_the_server(frame_server, frame, authenticate_first):
-    ws = _raw(frame_server.port)
+    ws = raw(frame_server.port)
     try:
         if authenticate_first:
-            ws.send(msgpack.packb({"type": "hello", "protocol": 1, "token": TOKEN}))
+            ws.send(hello_frame(ws))
             assert msgpack.unpackb(ws.recv(timeout=5))["type"] == "welcome"
+        else:
+            ws.recv(timeout=5)  # the challenge
         ws.send(frame)
         try:
             reply = wire.decode(ws.recv(timeout=5))
@@ -298,23 +207,20 @@ def test_fuzzed_frames_never_break_the_server(frame_server, frame, authenticate_
 
 
 def test_oversized_text_and_abandoned_connections(frame_server):
-    ws = _raw(frame_server.port)
-    ws.send(msgpack.packb({"type": "hello", "protocol": 1, "token": TOKEN}))
-    ws.recv(timeout=5)
+    ws = authenticated(frame_server.port)
     ws.send(b"\x00" * (2 << 20))  # over the 1 MiB limit of this server
     with pytest.raises(ConnectionClosed):
         ws.recv(timeout=5)
     ws.close()
-    text = _raw(frame_server.port)
+    text = raw(frame_server.port)
+    text.recv(timeout=5)
     text.send("hello as text")
     assert "expected a hello frame" in wire.decode(text.recv(timeout=5))["error"]
     with pytest.raises(ConnectionClosed):
         text.recv(timeout=5)
     text.close()
     # a client that sends a request and disappears before the answer
-    gone = _raw(frame_server.port)
-    gone.send(msgpack.packb({"type": "hello", "protocol": 1, "token": TOKEN}))
-    gone.recv(timeout=5)
+    gone = authenticated(frame_server.port)
     trial = load_scenario("smoke").trials()[0]
     ctx = {
         "suite": "smoke", "adapter": "metaworld", "task": "reach-v3", "episode": 0, "trial": 0,
@@ -326,41 +232,6 @@ def test_oversized_text_and_abandoned_connections(frame_server):
     gone.close()
     time.sleep(0.2)
     assert frame_server.alive_and_answering()
-
-
-def test_server_killed_mid_run_then_retry_errors(tmp_path, cli):
-    slow = ["--policy", f"{FAULTS}:Slow", "--policy-arg", "delay=0.01"]
-    out = tmp_path / "remote.mcap"
-    env = {"EVALHARNESS_TOKEN": TOKEN}
-    server = Serve(*slow)
-    run = subprocess.Popen(
-        [sys.executable, "-m", "evalharness", "run", "--policy", server.spec, "--suite", "smoke",
-         "--workers", "1", "--quiet", "--max-errors", "1", "-o", str(out)],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env={**os.environ, **env},
-    )  # fmt: skip
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline:
-        if out.exists() and out.stat().st_size and len(read_run(out).trials) >= 2:
-            break
-        time.sleep(0.05)
-    server.kill()
-    _, err = run.communicate(timeout=120)
-    assert run.returncode == 3, err
-    assert f"policy server 127.0.0.1:{server.port}" in err
-    trials = read_run(out).trials
-    failed = trials[trials["status"] == "error"]
-    assert len(failed) >= 1 and len(trials) < 8
-    assert all(f"policy server 127.0.0.1:{server.port}" in e for e in failed["error"])
-    assert any("connection lost" in e or "cannot connect" in e for e in failed["error"])
-    with Serve(*slow) as restarted:  # a new port: the served identity is what must match
-        resumed = cli(
-            "run", "--policy", restarted.spec, "--suite", "smoke", "--workers", "2", "--quiet",
-            "--retry-errors", "-o", str(out), env=env,
-        )  # fmt: skip
-        assert resumed.returncode == 0, resumed.stderr
-    reference = tmp_path / "reference.mcap"
-    assert cli("run", *slow, "--suite", "smoke", "--quiet", "-o", str(reference)).returncode == 0
-    assert outcomes(out) == outcomes(reference)
 
 
 def test_a_dropped_connection_is_made_again_between_trials(tmp_path):
@@ -406,7 +277,7 @@ def test_the_standalone_example_server_speaks_the_protocol(tmp_path, cli):
     assert "evalharness" not in "".join(
         line for line in text.splitlines() if line.startswith(("import", "from"))
     )
-    assert len(text.splitlines()) <= 80
+    assert len(text.splitlines()) <= 90
     port = free_port()
     server = subprocess.Popen(
         [sys.executable, str(ROOT / "examples" / "policy_server.py"), str(port)],

@@ -154,6 +154,8 @@ def run_guarded(command: click.Command, argv: Sequence[str], prog_name: str) -> 
         for line in getattr(exc, "details", ()):
             click.echo(line, err=True)
         click.echo(f"error: {exc}", err=True)
+        if getattr(exc, "resumable", False):  # e.g. the policy server is gone
+            click.echo(f"resume with:\n  {resume_command(argv, prog_name)}", err=True)
         return exc.exit_code
     except OSError as exc:  # the environment, not the input: a full disk, a vanished file
         _traceback_if_debug()

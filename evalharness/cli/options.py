@@ -63,6 +63,25 @@ policy_options = _stack(
     ]
 )
 
+local_policy_options = _stack(  # `serve`: the policy it builds (never a remote: one)
+    [
+        click.option(
+            "--policy",
+            "policy_spec",
+            required=True,
+            metavar="SPEC",
+            help="plugin:NAME, package.module:attr or path/file.py:attr.",
+        ),
+        click.option(
+            "--policy-arg",
+            "policy_args",
+            multiple=True,
+            metavar="KEY=VALUE",
+            help='Argument for the policy factory (repeatable; typed: 1, 0.5, true, "text").',
+        ),
+    ]
+)
+
 suite_options = _stack(
     [
         click.option(
@@ -152,6 +171,24 @@ service_options = _stack(
             default=0.0,
             show_default=True,
             help="With --policy-service: how long a batch waits for more requests.",
+        ),
+        click.option(
+            "--policy-instances",
+            type=click.IntRange(min=1, max=64),
+            default=1,
+            show_default=True,
+            metavar="N",
+            help="With --policy-service and a policy without act_batch: build it N times in"
+            " the policy process, so that N trials run at a time (not on Ray).",
+        ),
+        click.option(
+            "--reply-timeout",
+            type=FiniteFloatRange(min=0, min_open=True),
+            default=None,
+            metavar="SECONDS",
+            help="A served policy (remote: or --policy-service) that does not answer a request"
+            " in this long fails the trial (default 120; a stopped server is found sooner by"
+            " pings).",
         ),
         click.option(
             "--policy-gpus",

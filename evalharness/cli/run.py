@@ -136,6 +136,8 @@ def run(
     policy_service: bool,
     max_batch: int,
     max_wait_ms: float,
+    policy_instances: int,
+    reply_timeout: float | None,
     policy_gpus: float,
     out: Path | None,
     sequential_against: Path | None,
@@ -177,6 +179,8 @@ def run(
         policy_service=policy_service,
         max_batch=max_batch,
         max_wait_ms=max_wait_ms,
+        policy_instances=policy_instances,
+        reply_timeout=reply_timeout,
         policy_gpus=policy_gpus,
         sequential_against=sequential_against,
         sequential_alpha=alpha,
@@ -185,6 +189,9 @@ def run(
     if sequential_against is None and (max_trials is not None or alpha != 0.05):
         raise EvalHarnessError("--alpha and --max-trials apply to --sequential-against only")
     prepared = prepare(cfg)
+    if not quiet:
+        for note in prepared.notes:
+            click.echo(f"note: {note}", err=True)
     earlier = list(prepared.previous.records if prepared.previous else ())
     if prepared.previous is not None:
         retried = prepared.info["resumes"][-1]["retried"]

@@ -36,6 +36,7 @@ class WorkerSpec:
     token: str | None = None  # for a remote: policy (never recorded)
     connect_wait: float | None = None  # a policy service still starting: wait for it
     cameras: bool = True  # False: the policy reads no images (adapters may skip rendering)
+    reply_timeout: float | None = None  # a remote: policy: seconds per reply (None: default)
 
 
 def load_worker_suite(spec: WorkerSpec) -> Any:
@@ -93,7 +94,12 @@ def worker_main(conn: Connection, spec: WorkerSpec) -> None:
     try:
         suite = load_worker_suite(spec)
         policy = build_policy(
-            spec.policy, spec.checkpoint, spec.policy_args, spec.token, spec.connect_wait
+            spec.policy,
+            spec.checkpoint,
+            spec.policy_args,
+            spec.token,
+            spec.connect_wait,
+            spec.reply_timeout,
         )
     except BaseException as exc:
         conn.send(
@@ -211,7 +217,13 @@ def _default_start_method() -> str:
 
 class LocalExecutor:
     """Run trials in `workers` processes; call `on_record` in the parent for each outcome, in
-    completion order. `on_record` may raise to stop the run (workers are then terminated)."""
+    completion order. `on_record` may raise to stop the run (workers are then terminated), or
+    return "retry" to have the trial run again (it goes to the front of the queue).
+
+    `watch`: (descriptor, callback) pairs; when a descriptor becomes readable (say, the pidfd
+    of the policy service process) its callback is called, and may raise to stop the run."""
+
+    retries_trials = True
 
     def __init__(
         self,
@@ -239,6 +251,7 @@ class LocalExecutor:
             # per-worker import cost, no threads inherited from the parent (torch, tqdm).
             self._ctx.set_forkserver_preload(["evalharness.executors.local", *preload])
         self.deaths = 0
+        self.watch: list[tuple[int, Callable[[], None]]] = []
         self._pool: list[_Worker] = []
 
     def start(self, n_trials: int) -> None:
@@ -257,7 +270,7 @@ class LocalExecutor:
     def run(
         self,
         trials: Sequence[Trial],
-        on_record: Callable[[TrialRecord], None],
+        on_record: Callable[[TrialRecord], object],
         ordered: bool = False,
     ) -> None:
         queue = _Queue(trials, ordered)
@@ -273,7 +286,7 @@ class LocalExecutor:
             worker.stop()
 
     def _loop(
-        self, queue: _Queue, pool: list[_Worker], on_record: Callable[[TrialRecord], None]
+        self, queue: _Queue, pool: list[_Worker], on_record: Callable[[TrialRecord], object]
     ) -> None:
         while len(queue) or any(w.inflight for w in pool):
             busy = {t.key.task for w in pool for t in w.inflight}
@@ -283,7 +296,11 @@ class LocalExecutor:
                     busy.add(trial.key.task)
                     worker.send(trial)
             waitables: list[Any] = [w.conn for w in pool] + [w.process.sentinel for w in pool]
+            waitables += [fd for fd, _ in self.watch]
             ready = set(wait(waitables, timeout=self._next_deadline(pool)))
+            for fd, callback in self.watch:
+                if fd in ready:
+                    callback()
             for index, worker in enumerate(pool):
                 if worker.conn in ready:
                     try:
@@ -296,8 +313,10 @@ class LocalExecutor:
                     if kind == "ready":
                         worker.ready = True
                     elif kind == "result":
+                        trial = worker.inflight[0]
                         worker.finished()
-                        on_record(payload)
+                        if on_record(payload) == "retry":
+                            queue.push_front([trial])
                 elif worker.process.sentinel in ready:
                     pool[index] = self._replace(worker, queue, on_record, "worker process died")
                 elif self._expired(worker):
@@ -323,7 +342,7 @@ class LocalExecutor:
         self,
         worker: _Worker,
         queue: _Queue,
-        on_record: Callable[[TrialRecord], None],
+        on_record: Callable[[TrialRecord], object],
         reason: str,
         status: str = ERROR,
     ) -> _Worker:

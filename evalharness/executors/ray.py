@@ -231,6 +231,7 @@ class SimWorker:
             self.spec.policy_args,
             self.spec.token,
             self.spec.connect_wait,
+            self.spec.reply_timeout,
         )
         self.envs: dict[tuple[str, str], Any] = {}
 
@@ -369,6 +370,8 @@ class _Actor:
 class RayExecutor:
     """Run trials on Ray actors (see the module doc). The interface of LocalExecutor."""
 
+    retries_trials = True  # on_record may return "retry"
+
     def __init__(
         self,
         spec: WorkerSpec | None,
@@ -483,7 +486,7 @@ class RayExecutor:
     def run(
         self,
         trials: Sequence[Trial],
-        on_record: Callable[[TrialRecord], None],
+        on_record: Callable[[TrialRecord], object],
         ordered: bool = False,
     ) -> None:
         self.start(len(trials))
@@ -523,9 +526,11 @@ class RayExecutor:
                     except errors.RayError:  # the actor, its worker or its node is gone
                         self._lost(actor, queue, attempts, on_record, "its Ray worker died")
                         continue
+                    trial = actor.inflight[index][1]
                     del actor.inflight[index]
                     actor.running_since = time.monotonic()
-                    on_record(record)
+                    if on_record(record) == "retry":
+                        queue.push_front([trial])
                 self._expire(queue, on_record)
         except BaseException:
             self.shutdown()
@@ -564,7 +569,7 @@ class RayExecutor:
         actor: _Actor,
         queue: _Queue,
         attempts: dict[tuple[TrialKey, int], int],
-        on_record: Callable[[TrialRecord], None],
+        on_record: Callable[[TrialRecord], object],
         reason: str,
     ) -> None:
         """The actor died: the trials it finished are recorded, its running trial counts an
@@ -620,7 +625,7 @@ class RayExecutor:
             return None
         return max(0.0, min(running) + self.trial_timeout - time.monotonic()) + 0.01
 
-    def _expire(self, queue: _Queue, on_record: Callable[[TrialRecord], None]) -> None:
+    def _expire(self, queue: _Queue, on_record: Callable[[TrialRecord], object]) -> None:
         if self.trial_timeout is None:
             return
         now = time.monotonic()

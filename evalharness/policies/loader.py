@@ -308,19 +308,21 @@ def build_policy(
     args: Mapping[str, Any] | None = None,
     token: str | None = None,
     connect_wait: float | None = None,
+    reply_timeout: float | None = None,
 ) -> Any:
     """Resolve and construct a policy: ``factory(checkpoint, **args)``; for ``remote:HOST:PORT``
     a `RemotePolicy` connected with `token` (default: $EVALHARNESS_TOKEN), waiting up to
-    `connect_wait` seconds for a server that is still starting."""
+    `connect_wait` seconds for a server that is still starting, and up to `reply_timeout`
+    seconds for each reply (default `service.client.REPLY_TIMEOUT`)."""
     if spec.startswith("remote:"):
         if checkpoint is not None or args:
             raise EvalHarnessError(
                 "a remote policy's checkpoint and arguments are the server's: pass them to"
                 " `evalharness serve`, not to the client"
             )
-        from evalharness.service.client import RemotePolicy
+        from evalharness.service.client import REPLY_TIMEOUT, RemotePolicy
 
-        return RemotePolicy(spec, token, connect_wait)
+        return RemotePolicy(spec, token, connect_wait, reply_timeout or REPLY_TIMEOUT)
     factory = resolve_policy(spec)
     kwargs = dict(args or {})
     try:

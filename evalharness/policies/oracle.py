@@ -13,12 +13,13 @@ same actions.
 from __future__ import annotations
 
 import warnings
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 
 from evalharness.errors import EvalHarnessError
-from evalharness.policies import TrialContext
+from evalharness.policies import ActRequest, TrialContext
 
 
 def _metaworld_expert(task: str) -> Any:
@@ -87,24 +88,52 @@ class OraclePolicy:
                 f"{' ...' if len(uncovered) > 3 else ''} (choose others with --tasks)"
             )
 
+    @staticmethod
+    def _new_expert(ctx: TrialContext) -> Any:
+        make = _EXPERTS.get(ctx.adapter)
+        if make is None:
+            raise EvalHarnessError(f"oracle: no scripted experts for adapter {ctx.adapter!r}")
+        return make(ctx.task)
+
     def reset(self, ctx: TrialContext) -> None:
         key = (ctx.adapter, ctx.task)
         if key not in self._experts:
-            make = _EXPERTS.get(ctx.adapter)
-            if make is None:
-                raise EvalHarnessError(f"oracle: no scripted experts for adapter {ctx.adapter!r}")
-            self._experts[key] = make(ctx.task)
+            self._experts[key] = self._new_expert(ctx)
         self._expert = self._experts[key]
         if hasattr(self._expert, "reset"):
             self._expert.reset()
         self._ctx = ctx
 
+    def _act(self, expert: Any, ctx: TrialContext, obs: Any) -> np.ndarray:
+        action = np.asarray(expert.get_action(obs), dtype=np.float64)
+        if self.noise_std > 0:
+            action = action + ctx.noise.normal(0.0, self.noise_std, size=action.shape)
+        return np.clip(action, ctx.action_low, ctx.action_high)
+
     def act(self, obs: Any) -> np.ndarray:
         assert self._ctx is not None, "reset() must be called before act()"
-        action = np.asarray(self._expert.get_action(obs), dtype=np.float64)
-        if self.noise_std > 0:
-            action = action + self._ctx.noise.normal(0.0, self.noise_std, size=action.shape)
-        return np.clip(action, self._ctx.action_low, self._ctx.action_high)
+        return self._act(self._expert, self._ctx, obs)
+
+    @property
+    def act_batch(self) -> Any:
+        """The batched contract for the policy service, unless a subclass changed `act` or
+        `reset` (it is then served as it acts in-process, one trial at a time)."""
+        cls = type(self)
+        if cls.act is not OraclePolicy.act or cls.reset is not OraclePolicy.reset:
+            return None
+        return self._act_batch
+
+    def _act_batch(self, requests: Sequence[ActRequest]) -> list[np.ndarray]:
+        """Served: every trial has its own expert (its state machine) in its state dict, made
+        and reset at its first request as `reset` does in-process."""
+        actions = []
+        for r in requests:
+            if "expert" not in r.state:
+                r.state["expert"] = self._new_expert(r.ctx)
+                if hasattr(r.state["expert"], "reset"):
+                    r.state["expert"].reset()
+            actions.append(self._act(r.state["expert"], r.ctx, r.obs))
+        return actions
 
     def close(self) -> None:
         self._experts.clear()

@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 
-from evalharness.policies import TrialContext
+from evalharness.policies import ActRequest, TrialContext
 
 
 class RandomPolicy:
@@ -22,6 +23,19 @@ class RandomPolicy:
         assert self._ctx is not None, "reset() must be called before act()"
         ctx = self._ctx
         return ctx.noise.uniform(ctx.action_low, ctx.action_high)
+
+    @property
+    def act_batch(self) -> Any:
+        """The batched contract for the policy service, unless a subclass changed `act` or
+        `reset` (it is then served as it acts in-process, one trial at a time)."""
+        cls = type(self)
+        if cls.act is not RandomPolicy.act or cls.reset is not RandomPolicy.reset:
+            return None
+        return self._act_batch
+
+    def _act_batch(self, requests: Sequence[ActRequest]) -> list[np.ndarray]:
+        """Served: each request's action from its own trial's stream (as `act`)."""
+        return [r.ctx.noise.uniform(r.ctx.action_low, r.ctx.action_high) for r in requests]
 
     def close(self) -> None:
         self._ctx = None

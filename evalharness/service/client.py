@@ -5,11 +5,14 @@
 key and seeds), ``act`` sends an observation and returns the server's action, the trial's
 metrics come back with ``end``. `rollout.run_trial` runs it like any local policy.
 
-Faults are never silent: a connection that cannot be made or is lost raises `ServiceError`
-("policy server HOST:PORT: connection lost ..."), which the trial records as ``error``. At the
-start of a trial a dropped connection is re-made, with exponential backoff, `RETRIES` times; in
-the middle of a trial it is not (the server's state of that trial is gone, and its noise stream
-with it), so that trial is an error and the next one reconnects.
+Faults are never silent and never wait for ever: a connection that cannot be made or is lost,
+or a request without a reply for ``reply_timeout`` seconds (a stopped or hung server; default
+`REPLY_TIMEOUT`), raises `ServiceError` ("policy server HOST:PORT: connection lost ..."); the
+runner does not record such a trial as the policy's (see `runner.execute`: it is run again, or
+the run stops with exit 3 and the resume command once the server is gone). Keepalive pings find
+a dead peer while a reply is awaited. At the start of a trial a dropped connection is re-made,
+with backoff, `RETRIES` times; in the middle of a trial it is not (the server's state of that
+trial is gone, and its noise stream with it).
 """
 
 from __future__ import annotations
@@ -25,8 +28,10 @@ from evalharness.policies import TrialContext
 from evalharness.service import protocol as wire
 from evalharness.service.local import TOKEN_ENV, ServiceError
 
-RETRIES = 5  # reconnection attempts at the start of a trial (backoff 0.25, 0.5, 1, 2, 4 s)
-BACKOFF = 0.25
+RETRIES = 5  # reconnection attempts at the start of a trial (backoff 0.25, 0.5, 1, 2, 2 s)
+BACKOFF, MAX_BACKOFF = 0.25, 2.0
+REPLY_TIMEOUT = 120.0  # seconds a request may wait for its reply (`wait` frames restart it)
+PING_INTERVAL, PING_TIMEOUT = 10.0, 20.0
 LATENCY_ENV = "EVALHARNESS_LATENCY_LOG"  # benchmarks: append act round-trip seconds here
 
 
@@ -55,23 +60,26 @@ class Connection:
         token: str | None,
         retries: int = RETRIES,
         wait: float | None = None,
+        reply_timeout: float = REPLY_TIMEOUT,
     ) -> None:
         self.host, self.port = host, port
-        self.address = f"{host}:{port}"
+        self.address = f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
         self.token = token
         self.retries = retries
         self.wait = wait  # first connection: keep trying this long (a policy still loading)
+        self.reply_timeout = reply_timeout
         self.welcome: dict[str, Any] = {}
         self._ws: Any = None
         self.connect()
 
     def connect(self) -> None:
-        from websockets.exceptions import InvalidHandshake, InvalidURI
+        from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidURI
         from websockets.sync.client import connect
 
         last: Exception | None = None
         host = f"[{self.host}]" if ":" in self.host else self.host
         deadline = time.monotonic() + (self.wait or 0.0)
+        opening = min(10.0, self.reply_timeout)
         attempt = 0
         while True:
             if attempt:
@@ -80,22 +88,53 @@ class Connection:
                         f"policy server {self.address}: cannot connect after {attempt}"
                         f" attempts ({type(last).__name__}: {last})"
                     )
-                time.sleep(min(BACKOFF * 2 ** (attempt - 1), 1.0 if self.wait else 60.0))
+                time.sleep(min(BACKOFF * 2 ** (attempt - 1), 1.0 if self.wait else MAX_BACKOFF))
             attempt += 1
+            ws = None
             try:
                 ws = connect(
                     f"ws://{host}:{self.port}",
                     max_size=wire.DEFAULT_MAX_MESSAGE,
                     compression=None,
-                    open_timeout=10,
+                    open_timeout=opening,
                     close_timeout=2,
+                    ping_interval=PING_INTERVAL,
+                    ping_timeout=PING_TIMEOUT,
                 ).__enter__()  # a long-lived connection, closed in close()
+                challenge = wire.decode(ws.recv(timeout=opening))
                 break
-            except (OSError, TimeoutError, InvalidHandshake, InvalidURI) as exc:
-                last = exc
+            except (OSError, TimeoutError, InvalidHandshake, InvalidURI, ConnectionClosed) as exc:
+                last = exc  # not listening yet, or dropped before the hello: try again
+                if ws is not None:
+                    ws.close()
+            except wire.ProtocolError as exc:
+                if ws is not None:
+                    ws.close()
+                raise ServiceError(f"policy server {self.address}: {exc}") from None
         self.wait = None  # reconnections later use the bounded retries
         self._ws = ws
-        hello = {"type": "hello", "protocol": wire.PROTOCOL_VERSION, "token": self.token or ""}
+        if challenge["type"] == "error":
+            self.close()
+            raise Unauthorized(
+                f"policy server {self.address} refused us: {challenge.get('error')} (does it"
+                f" speak protocol {wire.PROTOCOL_VERSION}?)"
+            )
+        nonce = challenge.get("nonce")
+        if challenge["type"] != "challenge" or not isinstance(nonce, bytes):
+            self.close()
+            raise ServiceError(
+                f"policy server {self.address}: expected a challenge, got {challenge['type']!r}"
+                f" (is it an evalharness policy server of protocol {wire.PROTOCOL_VERSION}?)"
+            )
+        try:
+            key = wire.check_token(self.token or "")
+        except ValueError:
+            key = (self.token or "").encode("utf-8", errors="replace")  # refused by the server
+        hello = {
+            "type": "hello",
+            "protocol": wire.PROTOCOL_VERSION,
+            "proof": wire.proof(key, nonce),
+        }
         reply = self._exchange(hello)
         if reply["type"] == "error":
             self.close()
@@ -107,13 +146,24 @@ class Connection:
         self.welcome = reply
 
     def _exchange(self, message: dict[str, Any]) -> dict[str, Any]:
+        """Send `message` and return its reply; `wait` frames (a reset queued for a busy
+        policy) restart the reply timeout."""
         from websockets.exceptions import ConnectionClosed
 
         if self._ws is None:
             raise ServiceError(f"policy server {self.address}: connection lost")
         try:
             self._ws.send(wire.encode(message))
-            return wire.decode(self._ws.recv())
+            while True:
+                reply = wire.decode(self._ws.recv(timeout=self.reply_timeout))
+                if reply["type"] != "wait":
+                    return reply
+        except TimeoutError:
+            self.close()  # a reply that comes later would answer the next request
+            raise ServiceError(
+                f"policy server {self.address}: no reply in {self.reply_timeout:g} s"
+                " (--reply-timeout)"
+            ) from None
         except (ConnectionClosed, OSError, wire.ProtocolError) as exc:
             self._ws = None
             raise ServiceError(
@@ -154,10 +204,16 @@ def _key(ctx: TrialContext) -> str:
 class RemotePolicy:
     """The Policy contract, served by a policy server (see the module doc)."""
 
-    def __init__(self, spec: str, token: str | None = None, wait: float | None = None) -> None:
+    def __init__(
+        self,
+        spec: str,
+        token: str | None = None,
+        wait: float | None = None,
+        reply_timeout: float = REPLY_TIMEOUT,
+    ) -> None:
         host, port = parse_address(spec)
         token = token if token is not None else os.getenv(TOKEN_ENV)
-        self.conn = Connection(host, port, token, wait=wait)
+        self.conn = Connection(host, port, token, wait=wait, reply_timeout=reply_timeout)
         self._trial: str | None = None
         self._latency_log = os.environ.get(LATENCY_ENV)
         self.latencies: list[float] = []  # act round trips (s), kept when LATENCY_ENV is set

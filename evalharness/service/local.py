@@ -1,9 +1,11 @@
 """`run --policy-service`: the policy process of one run.
 
-The run starts ``evalharness serve`` on 127.0.0.1 with a free port and a fresh random token, in
-its own session (a Ctrl-C at the terminal reaches the run, which then stops the service itself),
-waits until it listens, and gives its workers ``remote:127.0.0.1:PORT`` and the token. The
-service watches the run's process and exits if the run disappears (killed with -9).
+The run binds a socket on 127.0.0.1 (a free port) and hands it to ``evalharness serve``, started
+with a fresh random token in its own session (a Ctrl-C at the terminal reaches the run, which
+then stops the service itself); no other local process can take the port in between. The run
+waits until the service listens and gives its workers ``remote:127.0.0.1:PORT`` and the token.
+The service watches the run's process and exits if the run disappears (killed with -9); the run
+watches the service (`sentinel`) and stops at once, with exit 3, if the service dies.
 """
 
 from __future__ import annotations
@@ -65,6 +67,30 @@ class LocalService:
     port: int
     token: str
     log: Path
+    _pidfd: int | None = None
+
+    def sentinel(self) -> int | None:
+        """A descriptor that becomes readable when the service process exits (Linux), or None."""
+        if self._pidfd is None and hasattr(os, "pidfd_open"):
+            try:
+                self._pidfd = os.pidfd_open(self.process.pid)
+            except OSError:
+                return None
+        return self._pidfd
+
+    def gone(self, wait: float = 0.0) -> str | None:
+        """None while the service runs; else why it stopped (its exit code and last log line).
+        `wait`: seconds to give a process that is exiting (a client saw its socket close)."""
+        try:
+            code = self.process.wait(timeout=wait) if wait else self.process.poll()
+        except subprocess.TimeoutExpired:
+            return None
+        if code is None:
+            return None
+        text = self.log.read_text(errors="replace") if self.log.exists() else ""
+        lines = text.strip().splitlines()
+        how = f"killed by signal {-code}" if code < 0 else f"exit code {code}"
+        return how + (f"; its last words: {lines[-1]}" if lines else "")
 
     @property
     def spec(self) -> str:
@@ -88,6 +114,9 @@ class LocalService:
             raise EvalHarnessError("the policy service listens on an unexpected port")
 
     def stop(self) -> None:
+        if self._pidfd is not None:
+            os.close(self._pidfd)
+            self._pidfd = None
         if self.process.poll() is None:
             self.process.terminate()
             try:
@@ -104,14 +133,15 @@ def start_local_service(
     args: Mapping[str, Any],
     max_batch: int,
     max_wait_ms: float,
+    instances: int = 1,
 ) -> LocalService:
-    """Start the policy process on a free port and return at once (its address is known, so
-    the simulator workers start meanwhile and connect when it listens); `wait_ready` then waits
-    for it, or raises EvalHarnessError with the process's own error line."""
+    """Start the policy process on a socket bound here and return at once (its address is
+    known, so the simulator workers start meanwhile and connect when it listens); `wait_ready`
+    then waits for it, or raises EvalHarnessError with the process's own error line."""
     token = secrets.token_urlsafe(32)
-    with socket.socket() as probe:  # a free port now; the service binds it a moment later
-        probe.bind(("127.0.0.1", 0))
-        port = int(probe.getsockname()[1])
+    listener = socket.socket()
+    listener.bind(("127.0.0.1", 0))  # held from now on: the service serves on this very socket
+    port = int(listener.getsockname()[1])
     workdir = Path(tempfile.mkdtemp(prefix="evalharness-service-"))
     ready, log = workdir / "ready.json", workdir / "service.log"
     command = [sys.executable, "-m", "evalharness", "serve", "--policy", policy]
@@ -120,8 +150,10 @@ def start_local_service(
     for key, value in args.items():
         command += ["--policy-arg", f"{key}={toml_value(value)}"]
     command += [
-        "--port",
-        str(port),
+        "--listen-fd",
+        str(listener.fileno()),
+        "--instances",
+        str(instances),
         "--max-batch",
         str(max_batch),
         "--max-wait-ms",
@@ -135,8 +167,16 @@ def start_local_service(
     if os.environ.get(STATS_ENV):  # benchmarks: the batching statistics, written at the end
         command += ["--stats-file", os.environ[STATS_ENV]]
     env = {**os.environ, TOKEN_ENV: token}
-    with open(log, "wb") as err:
-        process = subprocess.Popen(
-            command, env=env, stdout=subprocess.DEVNULL, stderr=err, start_new_session=True
-        )
+    try:
+        with open(log, "wb") as err:
+            process = subprocess.Popen(
+                command,
+                env=env,
+                stdout=subprocess.DEVNULL,
+                stderr=err,
+                start_new_session=True,
+                pass_fds=(listener.fileno(),),
+            )
+    finally:
+        listener.close()  # the child's copy stays; once it dies, connecting is refused
     return LocalService(process, port, token, log)
