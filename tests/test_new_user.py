@@ -177,6 +177,9 @@ def _bad_invocations(tmp_path):
         "run": [
             ["run", "--policy", "plugin:oracle", "--suite", "smoke", "--executor", "spark"],
             ["run", "--policy", "plugin:oracle", *SMOKE, "--policy-gpus", "-1"],
+            ["run", "--policy", "plugin:oracle", *SMOKE, "--reply-timeout", "5"],
+            ["run", "--policy", "plugin:oracle", *SMOKE, "--policy-instances", "2"],
+            ["run", "--policy", "plugin:oracle", *SMOKE, "--reply-timeout", "0"],
             ["run", "--policy", "plugin:oracle", *SMOKE, "--executor", "ray", "--ray-address", "x"],
             [
                 "run",
@@ -385,6 +388,10 @@ def _bad_invocations(tmp_path):
             ["serve", "--policy", "remote:127.0.0.1:1", "--port", "0"],
             ["serve", "--policy", "plugin:oracle", "--port", "0", "--max-batch", "0"],
             ["serve", "--policy", "plugin:oracle", "--port", "0", "--max-wait-ms", "nan"],
+            ["serve", "--policy", "plugin:oracle", "--port", "0", "--instances", "2"],
+            ["serve", "--policy", "plugin:oracle", "--port", "0", "--idle-timeout", "0"],
+            ["serve", "--policy", "plugin:oracle", "--port", "0", "--max-connections", "0"],
+            ["serve", "--policy", "plugin:oracle"],
         ],
     }
     return rows

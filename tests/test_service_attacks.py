@@ -114,20 +114,25 @@ def test_an_unauthenticated_8mb_hello_costs_nothing(server):
         except OSError:
             pass
         attacker.close()
+    grown = rss_mb(pid) - baseline
     unfinished = []
-    for _ in range(4):
+    for _ in range(4):  # 16 MB of each 59 MB frame, then silence
         attacker = RawSocket(server.port)
         attacker.recv()
-        attacker.sock.sendall(RawSocket.header(59 << 20) + b"\0" * (1 << 20))
+        attacker.sock.settimeout(5)
+        try:
+            attacker.sock.sendall(RawSocket.header(59 << 20) + b"\0" * (16 << 20))
+        except OSError:
+            pass  # closed at the header
         unfinished.append(attacker)
     time.sleep(0.5)
-    grown = rss_mb(pid) - baseline
+    held = rss_mb(pid) - baseline - grown
     worst = actor.finish()
     for attacker in unfinished:
         attacker.close()
     assert worst < 0.1, f"a valid act took {worst * 1000:.0f} ms during the attack"
-    assert grown < 50, f"the server grew by {grown:.0f} MB"
-    assert rss_mb(pid) - baseline < 4 + 50  # the unfinished frames cost < 1 MB each
+    assert grown < 50, f"the 8 MB hellos grew the server by {grown:.0f} MB"
+    assert held < 4, f"4 unfinished frames hold {held:.1f} MB (< 1 MB each)"
 
 
 def test_after_the_welcome_every_decode_is_bounded(server):
@@ -180,7 +185,7 @@ def test_300_unauthenticated_sockets_leave_a_valid_client_served():
         policy.reset(context())
         assert policy.act({"x": 1}).shape == (4,)
         policy.close()
-        assert time.monotonic() - started < 10
+        assert time.monotonic() - started < 3  # admitted at once, not after the flood times out
         for s in floods:
             s.close()
         server.proc.terminate()
@@ -214,7 +219,10 @@ def test_a_silent_trial_owner_releases_a_non_batched_policy():
         silent.act({})
         waiting = RemotePolicy(f"remote:127.0.0.1:{served.port}", TOKEN)
         started = time.monotonic()
-        waiting.reset(context(1))  # waits for the instance, then gets it
+        reset = threading.Thread(target=waiting.reset, args=(context(1),), daemon=True)
+        reset.start()  # waits for the instance, then gets it
+        reset.join(6)
+        assert not reset.is_alive(), "the silent owner kept the policy"
         assert 0.8 < time.monotonic() - started < 4
         assert waiting.act({}).shape == (4,)
         with pytest.raises(RemoteError, match="was released: its client sent nothing for 1 s"):
@@ -534,3 +542,30 @@ def test_the_example_server_requires_the_hello(tmp_path):
     finally:
         example.terminate()
         example.wait(timeout=10)
+
+
+def test_the_run_hands_its_service_a_bound_socket(tmp_path):
+    """10. `run --policy-service` binds the port itself and hands it over: while the policy
+    still loads, no other process can take the port (and receive the run's token)."""
+    from evalharness.service.local import start_local_service
+
+    plugin = tmp_path / "slow_start.py"
+    plugin.write_text(
+        "import time\n"
+        "class P:\n"
+        "    def __init__(self, checkpoint=None): time.sleep(3)\n"
+        "    def reset(self, ctx): self.ctx = ctx\n"
+        "    def act(self, obs): return self.ctx.action_low\n"
+    )
+    service = start_local_service(f"{plugin}:P", None, {}, 16, 0.0)
+    try:
+        assert "--listen-fd" in service.process.args and "--port" not in service.process.args
+        with socket.socket() as thief, pytest.raises(OSError, match="in use"):
+            thief.bind(("127.0.0.1", service.port))
+        assert not (service.log.parent / "ready.json").exists()  # still loading
+        service.wait_ready(60)
+        conn = Connection("127.0.0.1", service.port, service.token, retries=0)
+        assert conn.welcome["policy"]["spec"] == f"{plugin}:P"
+        conn.close()
+    finally:
+        service.stop()

@@ -29,8 +29,8 @@ _MEANINGS = {
     0: "success",
     1: "gate failed (significant regression, or required improvement not shown)",
     2: "bad input or usage (unknown suite, malformed file, runs that cannot be paired)",
-    3: "no usable result: stopped by --max-errors, or every trial ended in error/timeout"
-    " (the run file is valid; --resume continues it)",
+    3: "no usable result: stopped by --max-errors, every trial ended in error/timeout, or"
+    " the policy server is gone (the run file is valid; --resume continues it)",
     4: "replay did not reproduce a recorded outcome (each difference is listed)",
     130: "interrupted (Ctrl-C / SIGTERM; the run file is valid; the resume command is printed)",
     INTERNAL_ERROR: "internal error (a bug; --debug shows the traceback)",

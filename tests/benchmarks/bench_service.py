@@ -7,6 +7,10 @@ p50/p99 as the worker sees it, the achieved mean batch size, and the peak total 
 process of the run (parent, workers, policy process or server). Each configuration runs
 `--repeats` times, interleaved; medians are printed. Target: the policy service is not slower
 than in-process by more than 10 % at 2 workers; the model is in memory once.
+
+A second table serves a policy without act_batch (the same model behind `act` only): in-process,
+`--policy-service` (one instance: one trial at a time, whatever the workers) and
+`--policy-service --policy-instances W` (one instance per worker), trials/s side by side.
 """
 
 from __future__ import annotations
@@ -108,6 +112,10 @@ def run_once(mode: str, workers: int, ckpt: str, scenario: Path, tmp: Path) -> d
     elif mode == "policy-service":
         command = [*base, "--policy", "plugin:early_fusion", "--checkpoint", ckpt]
         command.append("--policy-service")
+    elif mode.startswith("unbatched"):  # Timed has act only: served one trial per instance
+        command = [*base, "--policy", f"{tmp / 'timed.py'}:Timed", "--checkpoint", ckpt]
+        command += ["--policy-service", "--policy-instances"]
+        command.append(str(workers if mode.endswith("instances") else 1))
     else:
         port = _free_port()
         server = subprocess.Popen(
@@ -129,7 +137,7 @@ def run_once(mode: str, workers: int, ckpt: str, scenario: Path, tmp: Path) -> d
         server.terminate()
         server.wait(timeout=30)
     assert proc.returncode == 0, f"{mode} exited {proc.returncode}"
-    lat = sorted(float(x) for x in latency.read_text().split())
+    lat = sorted(float(x) for x in latency.read_text().split()) or [float("nan")]
     batch = json.loads(stats.read_text())["mean_batch"] if stats.exists() else 1.0
     from evalharness.record.reader import read_run
 
@@ -179,6 +187,27 @@ def main() -> None:
                 cells = [f"{med[k]:.2f}" if k != "RSS MB" else f"{med[k]:.0f}" for k in keys]
                 ratio = med["trials/s"] / reference
                 print(f"| {workers} | {mode} | {' | '.join(cells)} | {ratio:.2f} |")
+        unbatched = ("unbatched", "unbatched-instances")
+        for _ in range(args.repeats):
+            for workers in (2, 4):
+                for mode in unbatched:
+                    results.setdefault((mode, workers), []).append(
+                        run_once(mode, workers, ckpt, scenario, tmp)
+                    )
+        print("\nA policy without act_batch (trials/s; vs the in-process run above):")
+        print("| workers | --policy-service | --policy-instances W | in-process |")
+        print("|---|---|---|---|")
+        for workers in (2, 4):
+            rate = {
+                m: statistics.median(r["trials/s"] for r in results[(m, workers)])
+                for m in ("in-process", *unbatched)
+            }
+            ref = rate["in-process"]
+            print(
+                f"| {workers} | {rate['unbatched']:.2f} ({rate['unbatched'] / ref:.2f}) |"
+                f" {rate['unbatched-instances']:.2f} ({rate['unbatched-instances'] / ref:.2f}) |"
+                f" {ref:.2f} |"
+            )
 
 
 if __name__ == "__main__":
