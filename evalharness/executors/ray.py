@@ -14,7 +14,8 @@ process) writes the run file exactly as with the local executor.
   trial whose worker died `MAX_ATTEMPTS` times while running it (a deterministic crash) is
   recorded as ``error`` with the reason. Every planned trial is recorded exactly once; the
   re-runs are counted (`execution_info`, written to the run file).
-* `ray` is an optional extra (`pip install evalharness[ray]`), imported only here.
+* `ray` is an optional extra (`pip install evalharness[ray]`), imported only here and in
+  `executors.ray_service` (the policy service as a Ray actor).
 """
 
 from __future__ import annotations
@@ -29,13 +30,8 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 from evalharness.errors import EvalHarnessError
-from evalharness.executors.local import (
-    PREFETCH,
-    WorkerSpec,
-    _Queue,
-    load_worker_suite,
-    run_cached,
-)
+from evalharness.executors.local import PREFETCH, _Queue
+from evalharness.executors.worker import WorkerSpec, load_worker_suite, run_cached
 from evalharness.rollout import ERROR, TIMEOUT, TrialRecord
 from evalharness.scenarios import Trial, TrialKey
 from evalharness.seeding import TrialSeeds
@@ -258,105 +254,6 @@ class SimWorker:
         close_quietly(self.policy)
 
 
-class PolicyServiceActor:
-    """The policy service as a Ray actor (`--policy-service` with `--executor ray`): the policy
-    is built once, on a node with `--policy-gpus` GPUs, and served to the simulator actors by the
-    same PolicyServer and protocol as locally, on the node's address with a fresh token."""
-
-    def __init__(
-        self,
-        spec: str,
-        checkpoint: str | None,
-        args: dict[str, Any],
-        token: str,
-        max_batch: int,
-        max_wait_ms: float,
-    ) -> None:
-        import asyncio
-
-        import ray
-
-        from evalharness.policies.loader import build_policy, policy_identity
-        from evalharness.service.server import PolicyServer
-
-        policy = build_policy(spec, checkpoint, args)
-        identity = policy_identity(spec, checkpoint, args)
-        self.server = PolicyServer(policy, identity, token, max_batch, max_wait_ms)
-        host = ray.util.get_node_ip_address()
-        bound: list[int] = []
-        started = threading.Event()
-
-        def ready(port: int) -> None:
-            bound.append(port)
-            started.set()
-
-        def serve() -> None:
-            try:
-                asyncio.run(self.server.serve_forever(host, 0, ready))
-            finally:
-                started.set()
-
-        threading.Thread(target=serve, daemon=True, name="policy-service").start()
-        started.wait()
-        if not bound:
-            raise RuntimeError(f"the policy service could not listen on {host}")
-        self.url = f"{host}:{bound[0]}"
-
-    def address(self) -> str:
-        return self.url
-
-
-class RayService:
-    """The driver's handle on a PolicyServiceActor: the interface of service.local.LocalService
-    (spec, token, wait_ready, stop)."""
-
-    def __init__(self, ray: Any, handle: Any, token: str) -> None:
-        self.ray, self.handle, self.token = ray, handle, token
-        self.spec = ""
-
-    def wait_ready(self, timeout: float = START_TIMEOUT) -> None:
-        errors = self.ray.exceptions
-        try:
-            address = self.ray.get(self.handle.address.remote(), timeout=timeout)
-        except errors.GetTimeoutError:
-            raise EvalHarnessError(
-                f"the policy service was not scheduled in {timeout:.0f} s (are --policy-gpus"
-                " GPUs and a CPU free in the cluster?)"
-            ) from None
-        except errors.RayError as exc:
-            raise EvalHarnessError(f"the policy service did not start: {_cause(exc)}") from None
-        self.spec = f"remote:{address}"
-
-    def stop(self) -> None:
-        try:
-            self.ray.kill(self.handle, no_restart=True)
-        except Exception:
-            pass
-
-
-def start_ray_service(
-    executor: RayExecutor,
-    policy: str,
-    checkpoint: str | None,
-    args: dict[str, Any],
-    max_batch: int,
-    max_wait_ms: float,
-    gpus: float,
-) -> RayService:
-    """Start the policy service actor on the executor's cluster and wait until it listens."""
-    import secrets
-
-    ray = executor.connect()
-    token = secrets.token_urlsafe(32)
-    executor.reserved_cpus += 1  # the service's CPU: not one for a simulator worker
-    remote = ray.remote(num_cpus=1, num_gpus=gpus, max_restarts=0)(PolicyServiceActor)
-    service = RayService(
-        ray, remote.remote(policy, checkpoint, dict(args), token, max_batch, max_wait_ms), token
-    )
-    service.wait_ready()
-    return service
-
-
 class _Actor:
     def __init__(self, handle: Any) -> None:
         self.handle = handle
@@ -556,7 +453,9 @@ class RayExecutor:
             if isinstance(exc, errors.RayTaskError) or getattr(exc, "actor_init_failed", False):
                 # building the suite or the policy failed on the worker (e.g. a checkpoint
                 # path that this node does not have): the run cannot go on anywhere like this
-                raise EvalHarnessError(f"a Ray worker could not start: {_cause(exc)}") from None
+                raise EvalHarnessError(
+                    f"a Ray worker could not start: {ray_error_cause(exc)}"
+                ) from None
             self.deaths += 1
             self._actors.remove(actor)  # its node is gone
             if not self._actors:
@@ -615,7 +514,7 @@ class RayExecutor:
         try:
             return _record(self._ray.get(ref))
         except self._ray.exceptions.RayTaskError as exc:  # run() raised: not a lost worker
-            return TrialRecord.failed(trial, ERROR, _cause(exc))
+            return TrialRecord.failed(trial, ERROR, ray_error_cause(exc))
 
     def _timeout(self) -> float | None:
         if self.trial_timeout is None:
@@ -649,7 +548,7 @@ class RayExecutor:
                 self._actors.append(self._new_actor())
 
 
-def _cause(exc: BaseException) -> str:
+def ray_error_cause(exc: BaseException) -> str:
     """The last line of a Ray error: the original exception, not Ray's header."""
     lines = [line.strip() for line in str(exc).strip().splitlines() if line.strip()]
     return lines[-1] if lines else type(exc).__name__

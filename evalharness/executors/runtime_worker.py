@@ -4,8 +4,9 @@ The local executor's workers, started with another Python: the child loads *this
 package from its directory (so both sides run the same code, whatever the runtime has installed),
 reads its WorkerSpec as JSON on stdin and runs `worker_main` on a socket pair with the parent,
 exactly as a multiprocessing worker does (the same messages; a local pipe between two of our own
-processes, never a network). `RuntimeContext` gives the executor the two things it takes from a
-multiprocessing context: `Pipe()` and `Process(target=worker_main, args=(conn, spec))`.
+processes, never a network). `RuntimeContext` gives the executor the three things it takes from a
+multiprocessing context: `Pipe()`, `Process(target=worker_main, args=(conn, spec))` and
+`get_start_method()`.
 """
 
 from __future__ import annotations
@@ -39,7 +40,7 @@ PARENT_ENV = "EVALHARNESS_PARENT_PID"
 
 
 def child_main(fd: int) -> None:
-    from evalharness.executors.local import WorkerSpec, worker_main
+    from evalharness.executors.worker import WorkerSpec, worker_main
 
     exit_with_parent()
     spec = WorkerSpec(**json.loads(sys.stdin.read()))

@@ -1,4 +1,4 @@
-"""Rendering comparisons: terminal table, Markdown, LaTeX (booktabs), CSV and JSON."""
+"""Rendering comparisons: terminal table, Markdown, LaTeX (booktabs), CSV, JSON and HTML."""
 
 from __future__ import annotations
 
@@ -9,21 +9,22 @@ import math
 from collections.abc import Sequence
 from typing import Any
 
-from evalharness.compare import CompareReport, Comparison, StageRow, TableResult
+from evalharness.compare import CompareReport, Comparison, TableResult
 from evalharness.record.reader import Run
+from evalharness.report.cells import (
+    STAGE_NOTE,
+    STAGE_TEST_NOTE,
+    fmt_ci,
+    fmt_p,
+    primary_p,
+    reachable,
+    stage_table,
+    stage_test_table,
+    stage_test_title,
+)
 from evalharness.report.tables import md_table, pct, render
 
 FORMATS = ("table", "md", "latex", "csv", "json", "html")
-
-
-def _p(p: float) -> str:
-    if p != p:
-        return "-"
-    return f"{p:.2e}" if p < 1e-3 else f"{p:.4f}"
-
-
-def _ci(low: float, high: float, scale: float = 100) -> str:
-    return f"[{low * scale:.1f}, {high * scale:.1f}]"
 
 
 def _describe_run(run: Run) -> str:
@@ -82,37 +83,26 @@ def _headers(report: CompareReport) -> list[str]:
     ]
 
 
-def _reachable(t: TableResult, alpha: float) -> bool:
-    return t.min_p < alpha
-
-
-def _primary(t: TableResult, alpha: float) -> str:
-    """The primary p, or why there is none: a test that cannot reach alpha prints no p."""
-    if not _reachable(t, alpha):
-        return f"n/a ({t.n_clusters} scenes)" if t.inference == "population" else _p(t.p_value)
-    return _p(t.p_value)
-
-
 def _row(t: TableResult, alpha: float, pooled: bool = False) -> list[str]:
     # the star follows the decision the report supports: Holm across tasks, the raw p pooled
     decided = t.p_value if pooled else t.p_holm
-    mark = "*" if _reachable(t, alpha) and decided < alpha else ""
+    mark = "*" if reachable(t, alpha) and decided < alpha else ""
     scenes = t.inference == "scenes"
     return [
         t.task,
         str(t.n),
-        f"{pct(t.rate_base.estimate)} {_ci(t.rate_base.low, t.rate_base.high)}",
-        f"{pct(t.rate_other.estimate)} {_ci(t.rate_other.low, t.rate_other.high)}",
+        f"{pct(t.rate_base.estimate)} {fmt_ci(t.rate_base.low, t.rate_base.high)}",
+        f"{pct(t.rate_other.estimate)} {fmt_ci(t.rate_other.low, t.rate_other.high)}",
         str(t.a),
         str(t.b),
         str(t.c),
         str(t.d),
-        f"{100 * t.diff.estimate:+.1f} {_ci(t.diff.low, t.diff.high)}",
-        _primary(t, alpha) + mark,
+        f"{100 * t.diff.estimate:+.1f} {fmt_ci(t.diff.low, t.diff.high)}",
+        primary_p(t, alpha) + mark,
         t.p_method,
-        _p(t.p_holm) if _reachable(t, alpha) else "-",
-        _p(t.p_clustered) if scenes else _p(t.mcnemar.p_value),
-        _p(t.clustered_p("sign-flip")) if scenes else str(t.n_clusters),
+        fmt_p(t.p_holm) if reachable(t, alpha) else "-",
+        fmt_p(t.p_clustered) if scenes else fmt_p(t.mcnemar.p_value),
+        fmt_p(t.clustered_p("sign-flip")) if scenes else str(t.n_clusters),
     ]
 
 
@@ -152,22 +142,6 @@ def footnote(report: CompareReport) -> str:
     )
 
 
-def _stage_table(rows: Sequence[StageRow]) -> tuple[list[str], list[list[str]]]:
-    names = [name for name, _ in rows[0].stages]
-    headers = [
-        "run",
-        "n",
-        *[f"{n} | {names[i - 1]}" if i else n for i, n in enumerate(names)],
-        "overall (product)",
-        "success",
-    ]
-    body = [
-        [r.run, str(r.n), *[pct(v) for _, v in r.stages], pct(r.overall), pct(r.success)]
-        for r in rows
-    ]
-    return headers, body
-
-
 def _stage_scope(report: CompareReport) -> str:
     covered = report.stages[0].tasks
     all_tasks = [t.task for t in report.comparisons[0].tasks] if report.comparisons else []
@@ -178,55 +152,6 @@ def _stage_scope(report: CompareReport) -> str:
     return text + "; - = no trial reached the previous stage."
 
 
-def _stage_test_table(test: Any) -> tuple[list[str], list[list[str]]]:
-    headers = [
-        "stage",
-        "reached: baseline %",
-        "other %",
-        "p",
-        "chain: pairs",
-        "baseline %",
-        "other %",
-        "p",
-    ]
-    body = []
-    for (name, rb, ro, t), (_, k, cb, co, tc) in zip(test.reached, test.chain, strict=True):
-        label = "success (overall)" if name == "success" else name
-        body.append(
-            [
-                label,
-                pct(rb),
-                pct(ro),
-                f"{_p(t.p_value)} ({t.method})",
-                str(k),
-                pct(cb),
-                pct(co),
-                f"{_p(tc.p_value)} ({tc.method})",
-            ]
-        )
-    return headers, body
-
-
-STAGE_TEST_NOTE = (
-    "paired McNemar per stage against the baseline, over the n paired trials that report every"
-    " stage flag; reached: the trials that reached this stage and every earlier one"
-    " (unconditional; success = overall); chain: the stage given the previous one, tested over"
-    " the pairs in which both runs reached the previous stage (the conditional chain)."
-)
-
-
-def _stage_test_title(test: Any) -> str:
-    return f"stage tests: {test.run} vs baseline (n = {test.n} paired trials)"
-
-
-STAGE_NOTE = (
-    "each stage rate is conditional on the previous stage (x | y: P(x given y)); n: the paired"
-    " trials that report every stage flag (tasks without one of the flags are left out);"
-    " overall = the product of the chain = trials that reached every stage and succeeded / n;"
-    " success: all successes of the same n trials, including any that skipped a flag."
-)
-
-
 def render_text(report: CompareReport) -> str:
     out = [f"baseline: {_describe_run(report.baseline)}"]
     for run, c in zip(report.others, report.comparisons, strict=True):
@@ -235,7 +160,7 @@ def render_text(report: CompareReport) -> str:
     out.append("")
     out.append(footnote(report))
     if report.stages:
-        headers, body = _stage_table(report.stages)
+        headers, body = stage_table(report.stages)
         out += [
             "",
             "stages:",
@@ -244,10 +169,10 @@ def render_text(report: CompareReport) -> str:
             _stage_scope(report),
         ]
     for test in report.stage_tests:
-        headers, body = _stage_test_table(test)
+        headers, body = stage_test_table(test)
         out += [
             "",
-            _stage_test_title(test) + ":",
+            stage_test_title(test) + ":",
             render(headers, body, align="l" + "r" * (len(headers) - 1)),
         ]
     if report.stage_tests:
@@ -262,7 +187,7 @@ def render_markdown(report: CompareReport) -> str:
         out.append(md_table(_headers(report), _rows(report, c)))
     out += ["", footnote(report)]
     if report.stages:
-        headers, body = _stage_table(report.stages)
+        headers, body = stage_table(report.stages)
         out += [
             "",
             "**Stages**",
@@ -274,8 +199,8 @@ def render_markdown(report: CompareReport) -> str:
             _stage_scope(report)[0].upper() + _stage_scope(report)[1:],
         ]
     for test in report.stage_tests:
-        headers, body = _stage_test_table(test)
-        out += ["", f"**{_stage_test_title(test)[0].upper() + _stage_test_title(test)[1:]}**"]
+        headers, body = stage_test_table(test)
+        out += ["", f"**{stage_test_title(test)[0].upper() + stage_test_title(test)[1:]}**"]
         out += ["", md_table(headers, body)]
     if report.stage_tests:
         out += ["", STAGE_TEST_NOTE[0].upper() + STAGE_TEST_NOTE[1:]]
@@ -295,7 +220,7 @@ def render_html(report: CompareReport) -> str:
     provenance and the highlighted results table of `evalharness report`."""
     from html import escape
 
-    from evalharness.report.page import CSS, _provenance, _results_table
+    from evalharness.report.html import CSS, provenance, results_table
 
     parts = [
         "<!doctype html><html><head><meta charset='utf-8'><title>evalharness compare"
@@ -304,8 +229,8 @@ def render_html(report: CompareReport) -> str:
         "td:first-child,th:first-child{text-align:left}</style></head><body>",
         f"<style>{CSS}</style>",
         f"<p><b>Baseline:</b> {escape(_describe_run(report.baseline))}</p>",
-        _provenance([report.baseline, *report.others]),
-        _results_table(report) if report.comparisons else "",
+        provenance([report.baseline, *report.others]),
+        results_table(report) if report.comparisons else "",
     ]
     for run, c in zip(report.others, report.comparisons, strict=True):
         parts.append(
@@ -316,14 +241,14 @@ def render_html(report: CompareReport) -> str:
         parts.append(_html_table(_headers(report), _rows(report, c)))
     parts.append(f"<p>{escape(footnote(report))}</p>")
     if report.stages:
-        headers, body = _stage_table(report.stages)
+        headers, body = stage_table(report.stages)
         parts.append("<p><b>Stages</b></p>")
         parts.append(_html_table(headers, body))
         parts.append(f"<p>{escape(STAGE_NOTE[0].upper() + STAGE_NOTE[1:])}</p>")
         parts.append(f"<p>{escape(_stage_scope(report))}</p>")
     for test in report.stage_tests:
-        headers, body = _stage_test_table(test)
-        parts.append(f"<p><b>{escape(_stage_test_title(test))}</b></p>")
+        headers, body = stage_test_table(test)
+        parts.append(f"<p><b>{escape(stage_test_title(test))}</b></p>")
         parts.append(_html_table(headers, body))
     if report.stage_tests:
         parts.append(f"<p>{escape(STAGE_TEST_NOTE[0].upper() + STAGE_TEST_NOTE[1:])}</p>")
@@ -403,8 +328,8 @@ def render_latex(report: CompareReport) -> str:
             ci = t.rate_base if i == 0 else t.rate_other
             value += rf" {{\scriptsize [{100 * ci.low:.1f}, {100 * ci.high:.1f}]}}"
             if i > 0:
-                holm = "" if j == len(tasks) - 1 else rf", $p_{{Holm}}$={_p(t.p_holm)}"
-                value += rf" {{\scriptsize ($p$={_primary(t, report.alpha)}{holm})}}"
+                holm = "" if j == len(tasks) - 1 else rf", $p_{{Holm}}$={fmt_p(t.p_holm)}"
+                value += rf" {{\scriptsize ($p$={primary_p(t, report.alpha)}{holm})}}"
             cells.append(value)
         lines.append(_latex_escape(run.label) + " & " + " & ".join(cells) + r" \\")
     esc = _latex_escape

@@ -4,158 +4,31 @@ inline CSS, inline SVG, figures as data URIs).
 Sections: the runs' provenance; the study's results table (tasks as columns, a row per run, the
 best cell of each column green and the second yellow, each p in small type, with a legend); a
 forest plot of the per-task and pooled differences with their intervals; the stage table and the
-per-stage tests; sweep and variance figures when given; the error summaries; the command that
-replays each failed trial.
+per-stage tests; sweep and variance figures when given; the error summaries; the replay commands
+of the first failed trials of each run (then one `--failures` command).
 """
 
 from __future__ import annotations
 
 import base64
-import json
 import shlex
 from collections.abc import Sequence
 from html import escape
 from pathlib import Path
 
 from evalharness import __version__
-from evalharness.compare import QUESTIONS, CompareReport, Comparison, TableResult
+from evalharness.compare import QUESTIONS, CompareReport
 from evalharness.record.reader import Run
-from evalharness.report.compare import (
+from evalharness.report.cells import (
     STAGE_NOTE,
     STAGE_TEST_NOTE,
-    _primary,
-    _reachable,
-    _stage_table,
-    _stage_test_table,
-    _stage_test_title,
+    stage_table,
+    stage_test_table,
+    stage_test_title,
 )
-from evalharness.report.tables import pct
+from evalharness.report.html import CSS, html_table_of, provenance, results_table
 
 FAILED_SHOWN = 25  # replay commands listed per run (then one --failures command)
-
-CSS = """
-body{font-family:system-ui,-apple-system,Segoe UI,Roboto,sans-serif;margin:2em auto;
-max-width:1200px;color:#222;line-height:1.4}
-h1{font-size:1.5em}h2{font-size:1.2em;margin-top:2em;border-bottom:1px solid #ddd}
-table{border-collapse:collapse;margin:.8em 0;font-size:.92em}
-td,th{border:1px solid #ccc;padding:3px 7px;text-align:right;vertical-align:top}
-td:first-child,th:first-child{text-align:left}
-th{background:#f4f4f4;overflow-wrap:anywhere;min-width:4em}
-code{overflow-wrap:anywhere}
-td.best{background:#c8efc0;font-weight:600}td.second{background:#fbf1b3}
-small{color:#555}
-.legend span{display:inline-block;padding:0 .6em;margin-right:.6em;border:1px solid #ccc}
-.legend .best{background:#c8efc0}.legend .second{background:#fbf1b3}
-code{background:#f6f6f6;padding:0 .25em;font-size:.9em}
-pre{background:#f6f6f6;padding:.5em;overflow-x:auto;font-size:.85em}
-.note{color:#555;font-size:.9em}
-table.prov td,table.prov th{text-align:left}.nw{white-space:nowrap}
-"""
-
-
-def _table(
-    headers: Sequence[str], rows: Sequence[Sequence[str]], raw: bool = False, cls: str = ""
-) -> str:
-    head = "".join(f"<th>{escape(h)}</th>" for h in headers)
-    body = "".join(
-        "<tr>" + "".join(f"<td>{c if raw else escape(str(c))}</td>" for c in row) + "</tr>"
-        for row in rows
-    )
-    attr = f" class='{cls}'" if cls else ""
-    return f"<table{attr}><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
-
-
-def _provenance(runs: Sequence[Run]) -> str:
-    rows = []
-    for run in runs:
-        info = run.info
-        pol = info["policy"]
-        args = json.dumps(pol.get("args") or {}, sort_keys=True)
-        digest = pol.get("checkpoint_digest") or ""
-        suite = info["suite"]
-        versions = "<br>".join(
-            f"<span class='nw'>{escape(k)} {escape(str(v))}</span>"
-            for k, v in info.get("versions", {}).items()
-        )
-        rows.append(
-            [
-                escape(run.label),
-                f"<code>{escape(pol['spec'])}</code><br><small>{escape(args)}</small>",
-                escape(pol.get("checkpoint") or "-")
-                + (f"<br><small>{escape(digest[:23])}</small>" if digest else ""),
-                f"{escape(suite['name'])}<br><small>{escape(suite['manifest_digest'][:23])}"
-                f"</small>",
-                escape(str(info.get("seed"))),
-                f"<small>{versions}</small>",
-                f"<small><code>{escape(info.get('command') or '')}</code></small>",
-                f"{escape(info.get('started_at') or '')}<br><small>{escape(run.state())}</small>",
-            ]
-        )
-    headers = ["run", "policy", "checkpoint", "suite", "seed", "versions", "command", "started"]
-    return _table(headers, rows, raw=True, cls="prov")
-
-
-def _ranks(values: Sequence[float]) -> list[str]:
-    """'best' / 'second' / '' per value (the highest, the next distinct value)."""
-    distinct = sorted({v for v in values if v == v}, reverse=True)
-    marks = {}
-    if distinct:
-        marks[distinct[0]] = "best"
-    if len(distinct) > 1:
-        marks[distinct[1]] = "second"
-    return [marks.get(v, "") for v in values]
-
-
-def _results_table(report: CompareReport) -> str:
-    """The study's layout: tasks as columns, a row per run, p in small type."""
-    first = report.comparisons[0]
-    tasks = [t.task for t in first.tasks]
-    columns = [*tasks, "pooled"]
-
-    def row_of(c: Comparison) -> dict[str, TableResult]:
-        return {**{t.task: t for t in c.tasks}, "pooled": c.pooled}
-
-    tables = [row_of(c) for c in report.comparisons]
-    base_rates = [
-        tables[0][col].rate_base.estimate if col in tables[0] else float("nan") for col in columns
-    ]
-    rows: list[list[float]] = [base_rates]
-    for table in tables:
-        rows.append([table[c].rate_other.estimate if c in table else float("nan") for c in columns])
-    marks = [_ranks([r[j] for r in rows]) for j in range(len(columns))]
-    html = ["<table><thead><tr><th>run</th>"]
-    html += [f"<th>{escape(c)}</th>" for c in columns]
-    html.append("</tr></thead><tbody>")
-    labels = [report.baseline.label, *(c.run for c in report.comparisons)]
-    for i, (label, rates) in enumerate(zip(labels, rows, strict=True)):
-        html.append(f"<tr><td>{escape(label)}{' (baseline)' if i == 0 else ''}</td>")
-        for j, col in enumerate(columns):
-            mark = marks[j][i]
-            cls = f" class='{mark}'" if mark else ""
-            cell = pct(rates[j])
-            if i > 0 and col in tables[i - 1]:
-                t = tables[i - 1][col]
-                if report.comparisons[i - 1].sequential is not None:
-                    # a sequential run: fixed-n p values are not valid after optional stopping
-                    cell += " <small>(seq)</small>"
-                else:
-                    decided = t.p_value if col == "pooled" else t.p_holm
-                    star = "*" if _reachable(t, report.alpha) and decided < report.alpha else ""
-                    cell += f" <small>(p={escape(_primary(t, report.alpha))}{star})</small>"
-            html.append(f"<td{cls}>{cell}</td>")
-        html.append("</tr>")
-    html.append("</tbody></table>")
-    question = QUESTIONS[report.inference]
-    test = first.pooled.p_method or first.pooled.mcnemar.method
-    html.append(
-        "<p class='legend'><span class='best'>best</span><span class='second'>second</span>"
-        f" success rate (%) per task and pooled; (p=...) the paired p against the baseline"
-        f" ({escape(test)} for the pooled row of the first comparison), answering"
-        f" {escape(question)}; * significant at alpha={report.alpha} (tasks: after Holm; the"
-        " pooled cell: its own p); (seq): a sequential run, whose fixed-n p is not valid."
-        "</p>"
-    )
-    return "".join(html)
 
 
 def _forest(report: CompareReport) -> str:
@@ -238,7 +111,7 @@ def _image(path: Path, alt: str) -> str:
 
 
 def _failed(run: Run) -> str:
-    from evalharness.runner import error_groups, format_error_groups
+    from evalharness.analysis.failures import error_groups, format_error_groups
 
     frame = run.trials
     parts = []
@@ -291,9 +164,9 @@ def render_page(
         + (f"; <code>{escape(command)}</code>" if command else "")
         + f". The p values answer: {escape(QUESTIONS[report.inference])}.</p>",
         "<h2 id='runs'>Runs</h2>",
-        _provenance(runs),
+        provenance(runs),
         "<h2 id='results'>Results</h2>",
-        _results_table(report),
+        results_table(report),
     ]
     for c in report.comparisons:
         pairing = c.pairing
@@ -310,12 +183,15 @@ def render_page(
         )
     parts += ["<h2 id='forest'>Differences</h2>", _forest(report)]
     if report.stages:
-        headers, body = _stage_table(report.stages)
-        parts += ["<h2 id='stages'>Stages</h2>", _table(headers, body)]
+        headers, body = stage_table(report.stages)
+        parts += ["<h2 id='stages'>Stages</h2>", html_table_of(headers, body)]
         parts.append(f"<p class='note'>{escape(STAGE_NOTE[0].upper() + STAGE_NOTE[1:])}</p>")
         for test in report.stage_tests:
-            headers, body = _stage_test_table(test)
-            parts += [f"<p><b>{escape(_stage_test_title(test))}</b></p>", _table(headers, body)]
+            headers, body = stage_test_table(test)
+            parts += [
+                f"<p><b>{escape(stage_test_title(test))}</b></p>",
+                html_table_of(headers, body),
+            ]
         if report.stage_tests:
             parts.append(
                 f"<p class='note'>{escape(STAGE_TEST_NOTE[0].upper() + STAGE_TEST_NOTE[1:])}</p>"
