@@ -9,15 +9,18 @@ import platform
 import re
 import sys
 import tempfile
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
 from evalharness import SCHEMA_VERSION, __version__
+from evalharness.analysis.failures import ErrorGroup as ErrorGroup  # re-exported
+from evalharness.analysis.failures import error_groups, format_error_groups
 from evalharness.errors import EvalHarnessError, RunFailed, RunInterrupted
-from evalharness.executors.local import LocalExecutor, WorkerSpec
+from evalharness.executors.local import LocalExecutor
+from evalharness.executors.worker import WorkerSpec
 from evalharness.outputs import ensure_dir
 from evalharness.policies.loader import close_quietly, policy_identity, policy_modules
 from evalharness.record.reader import Run, read_run
@@ -33,15 +36,7 @@ from evalharness.service.local import (
     ServiceError,
     start_local_service,
 )
-from evalharness.suites import (
-    Suite,
-    adapter_modules,
-    adapter_runtime,
-    check_options,
-    check_tasks,
-    load_adapter,
-    package_version,
-)
+from evalharness.suites import ResolvedSuite, Suite, check_tasks, package_version, resolve
 
 
 @dataclass(frozen=True)
@@ -72,6 +67,13 @@ class RunConfig:
     policy_gpus: float = 0.0  # GPUs of the policy service actor (--executor ray)
     policy_instances: int = 1  # --policy-service, a policy without act_batch: copies served
     reply_timeout: float | None = None  # a served policy: seconds per reply (None: the default)
+    # what the suite's adapter is, asked of the registry once (by the CLI; None: by prepare)
+    resolved: ResolvedSuite | None = field(default=None, compare=False, repr=False)
+
+    @property
+    def adapter(self) -> ResolvedSuite:
+        """The suite's adapter as the registry describes it (resolved once per run)."""
+        return self.resolved if self.resolved is not None else resolve(self.scenario.adapter)
 
 
 SERVED_TRIAL_TIMEOUT = 1800.0  # --trial-timeout of a served run that sets none (seconds)
@@ -205,7 +207,7 @@ class PreparedRun:
     executor: Any  # LocalExecutor or executors.ray.RayExecutor
     planned: int
     previous: Run | None = None
-    service: Any = None  # service.local.LocalService or executors.ray.RayService
+    service: Any = None  # service.local.LocalService or executors.ray_service.RayService
     monitor: SequentialMonitor | None = None
     notes: tuple[str, ...] = ()  # what the run chose for the user (printed by the CLI)
 
@@ -295,7 +297,7 @@ def _check_policy(policy: Any, cfg: RunConfig) -> None:
 
 def _runtime_of(cfg: RunConfig) -> Any:
     """The runtime the suite's workers need (installed), or None."""
-    name = adapter_runtime(cfg.scenario.adapter)
+    name = cfg.adapter.runtime
     if name is None:
         return None
     from evalharness.runtime import get_runtime
@@ -320,9 +322,7 @@ def check_ignored_options(cfg: RunConfig) -> None:
     than the user asked (say, locally when a cluster address was given)."""
     defaults = RunConfig(cfg.policy, cfg.scenario, cfg.out)
     remote = cfg.policy.startswith("remote:")
-    served = cfg.policy_service or (
-        adapter_runtime(cfg.scenario.adapter) is not None and not remote
-    )
+    served = cfg.policy_service or (cfg.adapter.implies_service and not remote)
     if cfg.ray_address is not None and cfg.executor != "ray":
         raise EvalHarnessError(
             "--ray-address is the cluster of --executor ray: add --executor ray (or drop"
@@ -363,7 +363,9 @@ def prepare(cfg: RunConfig) -> PreparedRun:
     check_output(cfg.out, cfg.force, cfg.resume)
     if cfg.max_errors is not None and cfg.max_errors < 0:
         raise EvalHarnessError(f"--max-errors must be >= 0, got {cfg.max_errors}")
-    check_options(cfg.scenario)
+    cfg = replace(cfg, resolved=cfg.adapter)  # the registry is asked here at the latest, once
+    adapter = cfg.adapter
+    adapter.check_options(cfg.scenario)
     if cfg.scenario.adapter == "manual":
         raise EvalHarnessError(
             f"{cfg.scenario.source_name} is a real-robot scenario (adapter manual): record its"
@@ -394,7 +396,8 @@ def prepare(cfg: RunConfig) -> PreparedRun:
     executor: Any = None
     try:
         if cfg.executor == "ray":
-            from evalharness.executors.ray import RayExecutor, start_ray_service
+            from evalharness.executors.ray import RayExecutor
+            from evalharness.executors.ray_service import start_ray_service
 
             executor = RayExecutor(None, cfg.workers, cfg.trial_timeout, cfg.ray_address)
         if cfg.policy_service and cfg.executor == "ray":  # a Ray actor, on --policy-gpus
@@ -430,12 +433,12 @@ def prepare(cfg: RunConfig) -> PreparedRun:
                 _reads_images(cfg.policy),
                 cfg.reply_timeout,
             )
-            preload = adapter_modules(cfg.scenario.adapter)
+            preload = adapter.modules
         else:
             spec = WorkerSpec(
                 cfg.scenario.adapter, cfg.policy, cfg.checkpoint, dict(cfg.policy_args)
             )
-            preload = [*adapter_modules(cfg.scenario.adapter), *policy_modules(cfg.policy)]
+            preload = [*adapter.modules, *policy_modules(cfg.policy)]
         if cfg.executor == "ray":
             executor.spec = spec
         else:
@@ -443,7 +446,7 @@ def prepare(cfg: RunConfig) -> PreparedRun:
                 spec, cfg.workers, cfg.trial_timeout, preload=preload, runtime=runtime
             )
         executor.start(len(trials))  # workers start up while the inputs are validated here
-        suite = load_adapter(cfg.scenario.adapter)
+        suite = adapter.load()
         check_tasks(suite, cfg.scenario.task_names, cfg.scenario.name)
         check_scenario = getattr(suite, "check_scenario", None)  # e.g. LIBERO's 50 states
         if callable(check_scenario):
@@ -638,45 +641,6 @@ def _check_all_recorded(trials: Sequence[Trial], records: Sequence[TrialRecord],
             f" recorded twice; {out} keeps what was recorded: `--resume` runs the rest;"
             " please report this"
         )
-
-
-@dataclass(frozen=True)
-class ErrorGroup:
-    """Trials that failed with the same message: how many, and one of their keys."""
-
-    message: str
-    status: str
-    count: int
-    example: str
-
-
-def error_groups(records: Iterable[TrialRecord | Mapping[str, Any]]) -> list[ErrorGroup]:
-    """The distinct error/timeout messages of `records` (TrialRecords or decoded trial
-    messages), most frequent first (ties: first seen)."""
-    groups: dict[tuple[str, str], list[str]] = {}
-    for rec in records:
-        if isinstance(rec, TrialRecord):
-            status, error, key = rec.status, rec.error, key_string(rec.key, rec.repeat)
-        else:
-            status, error, key = rec["status"], rec.get("error"), key_string_of(rec)
-        if status != OK:
-            groups.setdefault((status, error or status), []).append(key)
-    ordered = sorted(groups.items(), key=lambda item: -len(item[1]))
-    return [ErrorGroup(msg, status, len(keys), keys[0]) for (status, msg), keys in ordered]
-
-
-def format_error_groups(groups: Sequence[ErrorGroup], limit: int = 10) -> list[str]:
-    """A short summary (like pytest's): one line per distinct message, with a count and an
-    example trial key."""
-    if not groups:
-        return []
-    total = sum(g.count for g in groups)
-    lines = [f"failed trials: {total} ({len(groups)} distinct error message(s))"]
-    for g in groups[:limit]:
-        lines.append(f"  {g.count:>4} x {g.status.upper()} {g.message}  (e.g. {g.example})")
-    if len(groups) > limit:
-        lines.append(f"  ... and {len(groups) - limit} more (see `evalharness inspect --json`)")
-    return lines
 
 
 def check_usable(records: Sequence[Mapping[str, Any]], out: Path, details: bool = True) -> None:

@@ -47,10 +47,12 @@ def make_config(
     from evalharness.policies.loader import parse_policy_args
     from evalharness.runner import RunConfig, check_ignored_options, default_out
     from evalharness.scenarios import load_scenario
+    from evalharness.suites import resolve
 
     scenario = load_scenario(suite).narrow(split_tasks(tasks), episodes, trials, seed)
     args = parse_policy_args(policy_args)
     cfg = RunConfig(
+        resolved=resolve(scenario.adapter),  # the one question to the suite registry
         policy=policy_spec,
         policy_args=args,
         checkpoint=checkpoint,
@@ -152,10 +154,11 @@ def run(
     Example:
       evalharness run --policy plugin:oracle --suite metaworld-mt10 --episodes 2 --trials 3
     """
+    from evalharness.analysis.failures import error_groups, format_error_groups
     from evalharness.analysis.summary import summarize
     from evalharness.errors import EvalHarnessError
     from evalharness.report.summary import render_summary
-    from evalharness.runner import check_usable, error_groups, execute, format_error_groups, prepare
+    from evalharness.runner import check_usable, execute, prepare
     from evalharness.sequential import describe
 
     cfg = make_config(

@@ -11,6 +11,7 @@ simulator.
 
 from __future__ import annotations
 
+import functools
 import importlib
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
@@ -126,66 +127,108 @@ ADAPTERS: dict[str, AdapterInfo] = {
 }
 
 
-def adapter_runtime(name: str) -> str | None:
-    """The runtime an adapter's workers run in (None: this interpreter)."""
-    info = ADAPTERS.get(name)
-    return None if info is None else info.runtime
+@dataclass(frozen=True)
+class ResolvedSuite:
+    """What one suite adapter is, asked of the registry once per run (`resolve`) and handed
+    from the command line to the runner: its registry entry, the runtime its
+    workers need, the modules worth preloading, the option names it accepts, and what it
+    implies for the policy (a runtime's workers reach the policy through the service). The
+    executors get its name and modules; each worker process builds the adapter itself."""
+
+    info: AdapterInfo
+
+    @property
+    def name(self) -> str:
+        return self.info.name
+
+    @property
+    def runtime(self) -> str | None:
+        """The runtime its workers run in (None: this interpreter)."""
+        return self.info.runtime
+
+    @property
+    def implies_service(self) -> bool:
+        """Its workers run in another interpreter: the policy stays here, served to them."""
+        return self.info.runtime is not None
+
+    @property
+    def modules(self) -> list[str]:
+        """Modules worth importing once before workers fork (the adapter and its simulator)."""
+        if self.info.runtime is not None:
+            return []
+        return [self.info.target.partition(":")[0], self.info.requires_module]
+
+    @functools.cached_property
+    def options(self) -> frozenset[str]:
+        """The option names it accepts (its module's ``OPTIONS``), read without importing the
+        simulator."""
+        module = importlib.import_module(self.info.target.partition(":")[0])
+        names: Iterable[str] = module.OPTIONS
+        return frozenset(names)
+
+    def load(self) -> Suite:
+        """Import and construct the adapter. Raises EvalHarnessError with an install hint."""
+        module_name, _, attr = self.info.target.partition(":")
+        try:
+            module = importlib.import_module(module_name)
+            suite: Suite = getattr(module, attr)()
+        except ModuleNotFoundError as exc:
+            raise EvalHarnessError(
+                f"suite adapter {self.name!r} needs {exc.name!r}, which is not installed:"
+                f" {self.info.requires}"
+            ) from None
+        return suite
+
+    def check_options(self, scenario: Scenario) -> None:
+        """Refuse option names this adapter does not know, before any trial runs, with a
+        did-you-mean hint (the `[options]` table and every task's `options`)."""
+        allowed = self.options
+        tables = [("[options]", scenario.options)]
+        tables += [(f"tasks[{t.index}] ({t.name}).options", t.options) for t in scenario.tasks]
+        for where, table in tables:
+            for key in table:
+                if key not in allowed:
+                    raise EvalHarnessError(
+                        f"{scenario.source_name}: {where}: unknown {scenario.adapter} option"
+                        f" {key!r}{did_you_mean(key, allowed)}; options are:"
+                        f" {', '.join(sorted(allowed))}"
+                    )
 
 
-def load_adapter(name: str) -> Suite:
-    """Import and construct a suite adapter. Raises EvalHarnessError with an install hint."""
+def resolve(name: str) -> ResolvedSuite:
+    """The registry's entry for adapter `name`; EvalHarnessError for an unknown one."""
     info = ADAPTERS.get(name)
     if info is None:
         raise EvalHarnessError(
             f"unknown suite adapter {name!r}{did_you_mean(name, ADAPTERS)};"
             f" adapters: {', '.join(ADAPTERS)}"
         )
-    module_name, _, attr = info.target.partition(":")
-    try:
-        module = importlib.import_module(module_name)
-        suite = getattr(module, attr)()
-    except ModuleNotFoundError as exc:
-        raise EvalHarnessError(
-            f"suite adapter {name!r} needs {exc.name!r}, which is not installed: {info.requires}"
-        ) from None
-    return suite
+    return ResolvedSuite(info)
+
+
+def adapter_runtime(name: str) -> str | None:
+    """The runtime an adapter's workers run in (None: this interpreter, or unknown)."""
+    info = ADAPTERS.get(name)
+    return None if info is None else info.runtime
+
+
+def load_adapter(name: str) -> Suite:
+    """Import and construct a suite adapter. Raises EvalHarnessError with an install hint."""
+    return resolve(name).load()
 
 
 def adapter_modules(name: str) -> list[str]:
-    """Modules worth importing once before workers fork (the adapter and its simulator)."""
+    """Modules worth importing once before workers fork (see ResolvedSuite.modules)."""
     info = ADAPTERS.get(name)
-    if info is None or info.runtime is not None:
-        return []
-    return [info.target.partition(":")[0], info.requires_module]
-
-
-def adapter_options(name: str) -> frozenset[str] | None:
-    """The option names an adapter accepts (its module's ``OPTIONS``), read without importing
-    the simulator; None for an unknown adapter."""
-    info = ADAPTERS.get(name)
-    if info is None:
-        return None
-    module = importlib.import_module(info.target.partition(":")[0])
-    names: Iterable[str] = module.OPTIONS
-    return frozenset(names)
+    return [] if info is None else ResolvedSuite(info).modules
 
 
 def check_options(scenario: Scenario) -> None:
-    """Refuse option names the scenario's adapter does not know, before any trial runs, with a
-    did-you-mean hint (the `[options]` table and every task's `options`)."""
-    allowed = adapter_options(scenario.adapter)
-    if allowed is None:
-        return  # load_adapter reports the unknown adapter
-    tables = [("[options]", scenario.options)]
-    tables += [(f"tasks[{t.index}] ({t.name}).options", t.options) for t in scenario.tasks]
-    for where, table in tables:
-        for key in table:
-            if key not in allowed:
-                raise EvalHarnessError(
-                    f"{scenario.source_name}: {where}: unknown {scenario.adapter} option"
-                    f" {key!r}{did_you_mean(key, allowed)}; options are:"
-                    f" {', '.join(sorted(allowed))}"
-                )
+    """Refuse option names the scenario's adapter does not know (an unknown adapter is
+    reported by `resolve` / `load_adapter`)."""
+    info = ADAPTERS.get(scenario.adapter)
+    if info is not None:
+        ResolvedSuite(info).check_options(scenario)
 
 
 def check_tasks(suite: Suite, tasks: list[str], suite_name: str) -> None:
