@@ -21,8 +21,6 @@ JSON schemas, on a timeline of simulation time (trials one after another, a seco
 
 from __future__ import annotations
 
-import base64
-import io
 import json
 import math
 from collections.abc import Callable, Mapping, Sequence
@@ -30,94 +28,19 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-import numpy as np
-
 from evalharness.errors import EvalHarnessError, RunFailed
+from evalharness.replay_channels import SCHEMAS as SCHEMAS  # the replay file's schemas
+from evalharness.replay_channels import Channels, Recorder
 from evalharness.rollout import ERROR, TIMEOUT, TrialRecord, run_trial
 from evalharness.scenarios import Trial, key_string, parse_scenario
 
 if TYPE_CHECKING:  # the reader and writer need pandas and mcap, which a runtime may lack
     from evalharness.record.reader import Run
-    from evalharness.record.writer import RunWriter
 
 REPLAY_METADATA = "evalharness.replay"
 MISMATCH_EXIT = 4
 COMPARED = ("status", "success", "steps", "stages")
 MAX_ENVS = 4  # envs a replay keeps open (one per task and options)
-_TIME = {
-    "type": "object",
-    "properties": {"sec": {"type": "integer", "minimum": 0}, "nsec": {"type": "integer"}},
-}
-_XYZ = {"type": "object", "properties": {k: {"type": "number"} for k in "xyz"}}
-_XYZW = {"type": "object", "properties": {k: {"type": "number"} for k in "xyzw"}}
-SCHEMAS: dict[str, dict[str, Any]] = {
-    "evalharness.Values": {
-        "type": "object",
-        "description": "a numeric vector at a step of a replayed trial",
-        "properties": {
-            "timestamp": _TIME,
-            "step": {"type": "integer"},
-            "values": {"type": "array", "items": {"type": "number"}},
-        },
-    },
-    "evalharness.Stages": {
-        "type": "object",
-        "description": "stage flags (reached at this step) and success of a replayed trial",
-        "properties": {
-            "timestamp": _TIME,
-            "step": {"type": "integer"},
-            "key": {"type": "string"},
-            "success": {"type": "boolean"},
-            "stages": {
-                "type": "array",
-                "items": {
-                    "type": "object",
-                    "properties": {"name": {"type": "string"}, "reached": {"type": "boolean"}},
-                },
-            },
-        },
-    },
-    "foxglove.FrameTransforms": {
-        "type": "object",
-        "properties": {
-            "transforms": {
-                "type": "array",
-                "items": {
-                    "type": "object",
-                    "properties": {
-                        "timestamp": _TIME,
-                        "parent_frame_id": {"type": "string"},
-                        "child_frame_id": {"type": "string"},
-                        "translation": _XYZ,
-                        "rotation": _XYZW,
-                    },
-                },
-            }
-        },
-    },
-    "foxglove.Log": {
-        "type": "object",
-        "properties": {
-            "timestamp": _TIME,
-            "level": {"type": "integer", "description": "1 debug, 2 info, 3 warning, 4 error"},
-            "message": {"type": "string"},
-            "name": {"type": "string"},
-            "file": {"type": "string"},
-            "line": {"type": "integer"},
-        },
-    },
-    "foxglove.CompressedImage": {
-        "type": "object",
-        "properties": {
-            "timestamp": _TIME,
-            "frame_id": {"type": "string"},
-            "data": {"type": "string", "contentEncoding": "base64"},
-            "format": {"type": "string"},
-        },
-    },
-}
-for _name, _schema in SCHEMAS.items():
-    _schema["title"] = _name
 
 
 @dataclass(frozen=True)
@@ -247,167 +170,6 @@ def compare_outcome(recorded: Mapping[str, Any], replayed: TrialRecord) -> list[
     return found
 
 
-class _Recorder:
-    """The rollout observer: writes the per-step channels of one trial."""
-
-    def __init__(self, out: _Channels, env: Any, key: str, base_ns: int, cameras: Sequence[str]):
-        self.out, self.env, self.key, self.base_ns = out, env, key, base_ns
-        self.cameras = cameras
-        self.mujoco = env.mujoco() if callable(getattr(env, "mujoco", None)) else None
-        self.t0 = 0.0
-        self.stages: dict[str, bool] = {}
-        self.success = False
-        self.last_ns = base_ns
-        self.renderers: dict[str, Any] = {}
-
-    def now(self, step: int) -> int:
-        if self.mujoco is not None:
-            return self.base_ns + round((float(self.mujoco[1].time) - self.t0) * 1e9)
-        return self.base_ns + step * 50_000_000  # 20 Hz when the env gives no time
-
-    def reset(self, obs: Any) -> None:
-        if self.mujoco is not None:  # after the reset: an env may build a new simulator in it
-            self.mujoco = self.env.mujoco()
-            self.t0 = float(self.mujoco[1].time)
-        self.stages = dict.fromkeys(self.env.stage_names, False)
-        t = self.now(0)
-        self.out.log(t, f"{self.key}: {self.env.instruction}")
-        self._observe(t, 0, obs)
-        self._stages(t, 0)
-
-    def step(self, step: int, action: np.ndarray, result: Any) -> None:
-        t = self.now(step)
-        self.last_ns = t
-        self.out.values("/replay/action", t, step, action)
-        self._observe(t, step, result.obs)
-        changed = False
-        for name, reached in result.stages.items():
-            if reached and not self.stages.get(name, False):
-                self.stages[name] = changed = True
-        if result.success != self.success:
-            self.success, changed = bool(result.success), True
-        if changed:
-            self._stages(t, step)
-
-    def _stages(self, t: int, step: int) -> None:
-        self.out.message(
-            "/replay/stages",
-            "evalharness.Stages",
-            t,
-            {
-                "timestamp": _stamp(t),
-                "step": step,
-                "key": self.key,
-                "success": self.success,
-                "stages": [{"name": k, "reached": v} for k, v in self.stages.items()],
-            },
-        )
-
-    def _observe(self, t: int, step: int, obs: Any) -> None:
-        parts = obs.items() if isinstance(obs, Mapping) else [("state", obs)]
-        for name, value in parts:
-            arr = np.asarray(value)
-            if arr.dtype.kind in "fiub" and arr.ndim <= 1:
-                self.out.values(f"/replay/obs/{name}", t, step, arr.reshape(-1))
-        poses = getattr(self.env, "poses", None)
-        if callable(poses):
-            transforms = [
-                {
-                    "timestamp": _stamp(t),
-                    "parent_frame_id": "world",
-                    "child_frame_id": name,
-                    "translation": dict(zip("xyz", map(float, pos), strict=True)),
-                    "rotation": dict(zip("xyzw", map(float, quat), strict=True)),
-                }
-                for name, (pos, quat) in poses(obs).items()
-            ]
-            self.out.message(
-                "/replay/tf", "foxglove.FrameTransforms", t, {"transforms": transforms}
-            )
-        for camera in self.cameras:
-            self.out.image(f"/replay/camera/{camera}", t, self._render(camera))
-
-    def _render(self, camera: str) -> np.ndarray:
-        import mujoco
-
-        assert self.mujoco is not None
-        model, data = self.mujoco
-        renderer = self.renderers.get(camera)
-        if renderer is None:
-            renderer = self.renderers[camera] = mujoco.Renderer(model, self.out.size, self.out.size)
-        renderer.update_scene(data, camera)
-        for flag in _FAST:  # software GL on a CPU: ~6x the frame rate, at the cost of the looks
-            renderer.scene.flags[getattr(mujoco.mjtRndFlag, flag)] = 0
-        pixels = np.asarray(renderer.render())
-        return pixels[::-1] if getattr(self.env, "flip_cameras", False) else pixels
-
-    def close(self) -> None:
-        for renderer in self.renderers.values():
-            renderer.close()
-
-
-_FAST = ("mjRND_SHADOW", "mjRND_REFLECTION", "mjRND_SKYBOX")
-
-
-class _Channels:
-    """The replay file's extra channels on a RunWriter."""
-
-    def __init__(self, writer: RunWriter, size: int) -> None:
-        self.writer, self.size = writer, size
-        self.ids: dict[str, int] = {}
-        self.schemas: dict[str, int] = {}
-
-    def message(self, topic: str, schema: str, t: int, data: Mapping[str, Any]) -> None:
-        channel = self.ids.get(topic)
-        if channel is None:
-            if schema not in self.schemas:
-                self.schemas[schema] = self.writer.register_schema(schema, SCHEMAS[schema])
-            channel = self.ids[topic] = self.writer.register_channel(topic, self.schemas[schema])
-        self.writer.add_message(channel, t, json.dumps(data).encode())
-
-    def values(self, topic: str, t: int, step: int, values: Any) -> None:
-        vals = [float(v) if math.isfinite(float(v)) else 0.0 for v in np.asarray(values).ravel()]
-        self.message(
-            topic, "evalharness.Values", t, {"timestamp": _stamp(t), "step": step, "values": vals}
-        )
-
-    def log(self, t: int, text: str, level: int = 2) -> None:
-        self.message(
-            "/replay/log",
-            "foxglove.Log",
-            t,
-            {
-                "timestamp": _stamp(t),
-                "level": level,
-                "message": text,
-                "name": "evalharness.replay",
-                "file": "",
-                "line": 0,
-            },
-        )
-
-    def image(self, topic: str, t: int, pixels: np.ndarray) -> None:
-        from PIL import Image
-
-        buf = io.BytesIO()
-        Image.fromarray(pixels).save(buf, format="JPEG", quality=90)
-        self.message(
-            topic,
-            "foxglove.CompressedImage",
-            t,
-            {
-                "timestamp": _stamp(t),
-                "frame_id": topic.rsplit("/", 1)[-1],
-                "data": base64.b64encode(buf.getvalue()).decode(),
-                "format": "jpeg",
-            },
-        )
-
-
-def _stamp(t: int) -> dict[str, int]:
-    return {"sec": t // 1_000_000_000, "nsec": t % 1_000_000_000}
-
-
 def replay(
     run: Run,
     plan: Mapping[str, Trial],
@@ -435,7 +197,7 @@ def replay(
 
     result = ReplayResult()
     with RunWriter(out, info, run.scenario_text, run.manifest) as writer:
-        channels = _Channels(writer, camera_size)
+        channels = Channels(writer, camera_size)
 
         def finish(recorded: Mapping[str, Any], record: TrialRecord, end: int) -> None:
             key = trial_key_string(recorded)
@@ -504,12 +266,12 @@ def replay_trials(
     suite: Any,
     policy: Any,
     adapter: str,
-    channels: _Channels,
+    channels: Channels,
     cameras: Sequence[str],
     on_record: Callable[[int, TrialRecord, int], None],
 ) -> None:
     """Run each trial through `rollout.run_trial` with a recorder writing to `channels` (one env
-    per task and options, the MAX_ENVS last used kept: a LIBERO env holds ~300 MB);
+    per task and options, the MAX_ENVS most recently built kept: a LIBERO env holds ~300 MB);
     `on_record(index, record, end_ns)` after each. The timeline: each trial on simulation time,
     starting on the whole second after the last."""
     envs: dict[tuple[str, str], Any] = {}
@@ -536,7 +298,7 @@ def replay_trials(
             if cameras:
                 _check_cameras(env, cameras)
             key = key_string(trial.key, trial.repeat)
-            recorder = _Recorder(channels, env, key, base_ns, cameras)
+            recorder = Recorder(channels, env, key, base_ns, cameras)
             try:
                 record = run_trial(trial, env, policy, adapter, observer=recorder)
             finally:
@@ -561,15 +323,16 @@ def _replay_in_runtime(
     trials: Sequence[Trial],
     chosen: Sequence[Mapping[str, Any]],
     served: tuple[str, str | None],
-    channels: _Channels,
+    channels: Channels,
     cameras: Sequence[str],
     needs_images: bool,
     finish: Callable[[Mapping[str, Any], TrialRecord, int], None],
 ) -> None:
     """The trials in a child of the runtime's interpreter (it loads this evalharness), which
     sends back ("message", topic, schema, t, data) for every channel message, ("trial", index,
-    record, end_ns) after each trial, ("error", text) or ("done",): a local pipe between two of
-    our own processes."""
+    record, end_ns) after each trial, ("error", text) for a user error, ("failed", text) when the
+    simulator or the policy client broke, or ("done",): a local pipe between two of our own
+    processes."""
     import multiprocessing as mp
 
     from evalharness.executors.runtime_worker import RuntimeProcess
@@ -643,8 +406,8 @@ class _no_sigpipe:
             signal.signal(signal.SIGPIPE, self.previous)
 
 
-class _Forward(_Channels):
-    """`_Channels` in a runtime's child: every message goes back to the parent."""
+class _Forward(Channels):
+    """`Channels` in a runtime's child: every message goes back to the parent."""
 
     def __init__(self, conn: Any, size: int) -> None:
         self.conn, self.size = conn, size

@@ -30,13 +30,13 @@ def inspect_cmd(path: Path, as_json: bool, repair: Path | None, check: bool) -> 
     """Show a run file: how it was made (policy, checkpoint, suite, seeds, versions), whether
     it was closed cleanly, is intact and holds every planned trial, its per-task results and a
     summary of its errors. Every CRC is verified; damaged trials are counted, never guessed."""
+    from evalharness.analysis.failures import error_groups, format_error_groups
     from evalharness.analysis.summary import frame_outcomes, summarize
     from evalharness.errors import EvalHarnessError
     from evalharness.outputs import ensure_dir
     from evalharness.record.reader import read_run
     from evalharness.record.writer import copy_run
     from evalharness.report.summary import render_summary
-    from evalharness.runner import error_groups, format_error_groups
 
     run = read_run(path)
     if repair is not None:

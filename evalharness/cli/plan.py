@@ -144,7 +144,7 @@ def plan(
 
 
 def _pilot_effect(pilot: tuple[Path, Path]) -> tuple[Any, dict[str, float]]:
-    from evalharness.compare import pair_runs
+    from evalharness.pairing import pair_runs
     from evalharness.record.reader import read_run
     from evalharness.stats.design import effect_from_pilot
 

@@ -35,8 +35,8 @@ def _log(quiet: bool) -> Callable[[str], None]:
 
 def _error_summaries(run_files: Iterable[Path]) -> None:
     """The distinct error messages of each run file that has failed trials."""
+    from evalharness.analysis.failures import error_groups, format_error_groups
     from evalharness.record.reader import read_run
-    from evalharness.runner import error_groups, format_error_groups
 
     for path in run_files:
         lines = format_error_groups(error_groups(read_run(path).records))

@@ -1,0 +1,254 @@
+"""The replay channels: the per-step channels of a replayed trial, in Foxglove's well-known JSON
+schemas (see `evalharness.replay` for the channels), written through a RunWriter or forwarded
+from a runtime's child (`replay._Forward`). It only reads the env and the rollout's steps, so a
+trial is the same with or without it."""
+
+from __future__ import annotations
+
+import base64
+import io
+import json
+import math
+from collections.abc import Mapping, Sequence
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+if TYPE_CHECKING:  # the writer needs mcap, which a runtime may lack
+    from evalharness.record.writer import RunWriter
+
+_TIME = {
+    "type": "object",
+    "properties": {"sec": {"type": "integer", "minimum": 0}, "nsec": {"type": "integer"}},
+}
+_XYZ = {"type": "object", "properties": {k: {"type": "number"} for k in "xyz"}}
+_XYZW = {"type": "object", "properties": {k: {"type": "number"} for k in "xyzw"}}
+SCHEMAS: dict[str, dict[str, Any]] = {
+    "evalharness.Values": {
+        "type": "object",
+        "description": "a numeric vector at a step of a replayed trial",
+        "properties": {
+            "timestamp": _TIME,
+            "step": {"type": "integer"},
+            "values": {"type": "array", "items": {"type": "number"}},
+        },
+    },
+    "evalharness.Stages": {
+        "type": "object",
+        "description": "stage flags (reached at this step) and success of a replayed trial",
+        "properties": {
+            "timestamp": _TIME,
+            "step": {"type": "integer"},
+            "key": {"type": "string"},
+            "success": {"type": "boolean"},
+            "stages": {
+                "type": "array",
+                "items": {
+                    "type": "object",
+                    "properties": {"name": {"type": "string"}, "reached": {"type": "boolean"}},
+                },
+            },
+        },
+    },
+    "foxglove.FrameTransforms": {
+        "type": "object",
+        "properties": {
+            "transforms": {
+                "type": "array",
+                "items": {
+                    "type": "object",
+                    "properties": {
+                        "timestamp": _TIME,
+                        "parent_frame_id": {"type": "string"},
+                        "child_frame_id": {"type": "string"},
+                        "translation": _XYZ,
+                        "rotation": _XYZW,
+                    },
+                },
+            }
+        },
+    },
+    "foxglove.Log": {
+        "type": "object",
+        "properties": {
+            "timestamp": _TIME,
+            "level": {"type": "integer", "description": "1 debug, 2 info, 3 warning, 4 error"},
+            "message": {"type": "string"},
+            "name": {"type": "string"},
+            "file": {"type": "string"},
+            "line": {"type": "integer"},
+        },
+    },
+    "foxglove.CompressedImage": {
+        "type": "object",
+        "properties": {
+            "timestamp": _TIME,
+            "frame_id": {"type": "string"},
+            "data": {"type": "string", "contentEncoding": "base64"},
+            "format": {"type": "string"},
+        },
+    },
+}
+for _name, _schema in SCHEMAS.items():
+    _schema["title"] = _name
+
+
+class Recorder:
+    """The rollout observer: writes the per-step channels of one trial."""
+
+    def __init__(self, out: Channels, env: Any, key: str, base_ns: int, cameras: Sequence[str]):
+        self.out, self.env, self.key, self.base_ns = out, env, key, base_ns
+        self.cameras = cameras
+        self.mujoco = env.mujoco() if callable(getattr(env, "mujoco", None)) else None
+        self.t0 = 0.0
+        self.stages: dict[str, bool] = {}
+        self.success = False
+        self.last_ns = base_ns
+        self.renderers: dict[str, Any] = {}
+
+    def now(self, step: int) -> int:
+        if self.mujoco is not None:
+            return self.base_ns + round((float(self.mujoco[1].time) - self.t0) * 1e9)
+        return self.base_ns + step * 50_000_000  # 20 Hz when the env gives no time
+
+    def reset(self, obs: Any) -> None:
+        if self.mujoco is not None:  # after the reset: an env may build a new simulator in it
+            self.mujoco = self.env.mujoco()
+            self.t0 = float(self.mujoco[1].time)
+        self.stages = dict.fromkeys(self.env.stage_names, False)
+        t = self.now(0)
+        self.out.log(t, f"{self.key}: {self.env.instruction}")
+        self._observe(t, 0, obs)
+        self._stages(t, 0)
+
+    def step(self, step: int, action: np.ndarray, result: Any) -> None:
+        t = self.now(step)
+        self.last_ns = t
+        self.out.values("/replay/action", t, step, action)
+        self._observe(t, step, result.obs)
+        changed = False
+        for name, reached in result.stages.items():
+            if reached and not self.stages.get(name, False):
+                self.stages[name] = changed = True
+        if result.success != self.success:
+            self.success, changed = bool(result.success), True
+        if changed:
+            self._stages(t, step)
+
+    def _stages(self, t: int, step: int) -> None:
+        self.out.message(
+            "/replay/stages",
+            "evalharness.Stages",
+            t,
+            {
+                "timestamp": stamp(t),
+                "step": step,
+                "key": self.key,
+                "success": self.success,
+                "stages": [{"name": k, "reached": v} for k, v in self.stages.items()],
+            },
+        )
+
+    def _observe(self, t: int, step: int, obs: Any) -> None:
+        parts = obs.items() if isinstance(obs, Mapping) else [("state", obs)]
+        for name, value in parts:
+            arr = np.asarray(value)
+            if arr.dtype.kind in "fiub" and arr.ndim <= 1:
+                self.out.values(f"/replay/obs/{name}", t, step, arr.reshape(-1))
+        poses = getattr(self.env, "poses", None)
+        if callable(poses):
+            transforms = [
+                {
+                    "timestamp": stamp(t),
+                    "parent_frame_id": "world",
+                    "child_frame_id": name,
+                    "translation": dict(zip("xyz", map(float, pos), strict=True)),
+                    "rotation": dict(zip("xyzw", map(float, quat), strict=True)),
+                }
+                for name, (pos, quat) in poses(obs).items()
+            ]
+            self.out.message(
+                "/replay/tf", "foxglove.FrameTransforms", t, {"transforms": transforms}
+            )
+        for camera in self.cameras:
+            self.out.image(f"/replay/camera/{camera}", t, self._render(camera))
+
+    def _render(self, camera: str) -> np.ndarray:
+        import mujoco
+
+        assert self.mujoco is not None
+        model, data = self.mujoco
+        renderer = self.renderers.get(camera)
+        if renderer is None:
+            renderer = self.renderers[camera] = mujoco.Renderer(model, self.out.size, self.out.size)
+        renderer.update_scene(data, camera)
+        for flag in _FAST:  # software GL on a CPU: ~6x the frame rate, at the cost of the looks
+            renderer.scene.flags[getattr(mujoco.mjtRndFlag, flag)] = 0
+        pixels = np.asarray(renderer.render())
+        return pixels[::-1] if getattr(self.env, "flip_cameras", False) else pixels
+
+    def close(self) -> None:
+        for renderer in self.renderers.values():
+            renderer.close()
+
+
+_FAST = ("mjRND_SHADOW", "mjRND_REFLECTION", "mjRND_SKYBOX")
+
+
+class Channels:
+    """The replay file's extra channels on a RunWriter."""
+
+    def __init__(self, writer: RunWriter, size: int) -> None:
+        self.writer, self.size = writer, size
+        self.ids: dict[str, int] = {}
+        self.schemas: dict[str, int] = {}
+
+    def message(self, topic: str, schema: str, t: int, data: Mapping[str, Any]) -> None:
+        channel = self.ids.get(topic)
+        if channel is None:
+            if schema not in self.schemas:
+                self.schemas[schema] = self.writer.register_schema(schema, SCHEMAS[schema])
+            channel = self.ids[topic] = self.writer.register_channel(topic, self.schemas[schema])
+        self.writer.add_message(channel, t, json.dumps(data).encode())
+
+    def values(self, topic: str, t: int, step: int, values: Any) -> None:
+        vals = [float(v) if math.isfinite(float(v)) else 0.0 for v in np.asarray(values).ravel()]
+        self.message(
+            topic, "evalharness.Values", t, {"timestamp": stamp(t), "step": step, "values": vals}
+        )
+
+    def log(self, t: int, text: str, level: int = 2) -> None:
+        self.message(
+            "/replay/log",
+            "foxglove.Log",
+            t,
+            {
+                "timestamp": stamp(t),
+                "level": level,
+                "message": text,
+                "name": "evalharness.replay",
+                "file": "",
+                "line": 0,
+            },
+        )
+
+    def image(self, topic: str, t: int, pixels: np.ndarray) -> None:
+        from PIL import Image
+
+        buf = io.BytesIO()
+        Image.fromarray(pixels).save(buf, format="JPEG", quality=90)
+        self.message(
+            topic,
+            "foxglove.CompressedImage",
+            t,
+            {
+                "timestamp": stamp(t),
+                "frame_id": topic.rsplit("/", 1)[-1],
+                "data": base64.b64encode(buf.getvalue()).decode(),
+                "format": "jpeg",
+            },
+        )
+
+
+def stamp(t: int) -> dict[str, int]:
+    return {"sec": t // 1_000_000_000, "nsec": t % 1_000_000_000}
