@@ -2,7 +2,8 @@
 
 Exit codes (the CLI's contract, documented in the README): 0 success, 1 gate failed (only the
 gate returns it), 2 bad input or usage, 3 a run that produced no usable result (stopped by
---max-errors, or every trial ended in error/timeout), 130 interrupted, 70 internal error (a bug).
+--max-errors, every trial ended in error/timeout, or its policy server is gone), 4 a replay that
+did not reproduce a recorded outcome, 130 interrupted, 70 internal error (a bug).
 """
 
 from __future__ import annotations
@@ -19,9 +20,10 @@ class EvalHarnessError(Exception):
 
 
 class RunFailed(EvalHarnessError):
-    """A run whose trials failed: stopped by --max-errors, or every trial ended in error or
-    timeout (exit code 3). The run file stays valid; `details` are printed after the message
-    (the distinct error messages with counts)."""
+    """A run (or replay) without a usable result: stopped by --max-errors, every trial ended in
+    error or timeout, or the policy server is gone (exit code 3 unless a subclass says
+    otherwise). The run file stays valid; `details` are printed after the message (the distinct
+    error messages with counts)."""
 
     exit_code = 3
 

@@ -34,7 +34,7 @@ class VarianceRow:
     sqrt(sum_i T p_i (1 - p_i)) / N over the scenes' own rates p_i (T trials of scene i per
     evaluation), the spread expected from independent trials *on these fixed scenes*. It is
     below the binomial one whenever scenes differ, so "below binomial" alone shows nothing.
-    scene_rates: (successes, trials) per scene over all repeats, which estimate p_i
+    scene_counts: (successes, trials) per scene over all repeats, which estimate p_i
     (unbiased: p(1 - p) m / (m - 1) for m trials of the scene)."""
 
     trials_per_episode: int

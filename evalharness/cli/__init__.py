@@ -4,7 +4,8 @@ Subcommands are imported only when invoked (or listed), and import heavy package
 bodies, so `evalharness --help` starts fast and never imports a simulator.
 
 Every failure leaves as one line on stderr and a documented exit code (`exit_codes`): click's
-usage errors and EvalHarnessError exit 2, a run without a usable result exits 3, Ctrl-C and
+usage errors and EvalHarnessError exit 2, a run without a usable result exits 3, a replay that
+does not reproduce its recorded outcomes exits 4, Ctrl-C and
 SIGTERM exit 130 with the command that resumes, an unexpected exception is reported as an
 internal error with exit code 70 (`--debug` shows its traceback). Exit code 1 is the gate's
 "failed" and nothing else.

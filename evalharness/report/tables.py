@@ -1,4 +1,4 @@
-"""Plain-text tables for the terminal."""
+"""Plain-text tables for the terminal, and GitHub-flavoured Markdown tables."""
 
 from __future__ import annotations
 

@@ -27,7 +27,7 @@ from typing import Any
 
 from evalharness.errors import EvalHarnessError
 
-TOKEN_ENV = "EVALHARNESS_TOKEN"
+TOKEN_ENV = "EVALHARNESS_TOKEN"  # where `serve` and every client read the token
 
 
 class ServiceError(RuntimeError):
@@ -35,8 +35,7 @@ class ServiceError(RuntimeError):
     meets it is recorded as error with this text)."""
 
 
-# where `serve` and every client read the token
-STATS_ENV = "EVALHARNESS_SERVICE_STATS"
+STATS_ENV = "EVALHARNESS_SERVICE_STATS"  # benchmarks: where the service writes its statistics
 START_TIMEOUT = 600.0  # seconds for the policy to load (a multi-GB checkpoint takes a while)
 
 

@@ -29,8 +29,9 @@ end         trial                                                metrics {metric
 stats       -                                                    stats {...} (benchmarks)
 ==========  ===================================================  ==============================
 
-Any request can instead get ``error {error: str}``; a frame that fails authentication,
-decoding or the size limit gets that reply and the connection is closed. Until the welcome a
+Any request can instead get ``error {error: str}``; a frame that fails authentication or
+decoding gets that reply and the connection is closed; an oversized frame closes it (code 1009)
+without one. Until the welcome a
 frame may hold at most `HELLO_MAX` bytes and is decoded by `decode_hello` (plain msgpack, small
 length limits, no array hook); after it, frames are bounded by the server's ``max_message`` and
 every decode by `MAX_ELEMENTS` container elements, `MAX_DIMS` dimensions and short dtype

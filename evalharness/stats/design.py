@@ -9,7 +9,8 @@ The model (what `evalharness plan --scenes` assumes, all of it stated):
   random numbers make them agree more) and are independent otherwise; rho is set so that the
   overall discordance P(A != B) equals `discordance` (default: independent trials).
 * The tests are the harness's own: "scenes" the pooled McNemar (auto rule, two-sided), and
-  "population" the cluster sign-flip over scenes (exact up to 16 scenes, else random flips).
+  "population" the cluster sign-flip over scenes (the simulation enumerates the flips up to 16
+  scenes and draws random flips above; the harness's own test is exact for every K).
 
 `power` returns the rejection rate over `sims` seeded simulated studies (with its Monte Carlo
 standard error); `search` tries (scenes, trials per scene) designs within a rollout budget.
@@ -121,8 +122,9 @@ def _mcnemar_p(b: np.ndarray, c: np.ndarray, threshold: int) -> np.ndarray:
 
 
 def _sign_flip_p(d: np.ndarray, rng: np.random.Generator, resamples: int) -> np.ndarray:
-    """Two-sided sign-flip p for each row of d (sims, K), as `clustered.sign_flip` computes
-    it (exact enumeration up to 16 clusters, else random flips, p = (hits + 1)/(R + 1))."""
+    """Two-sided sign-flip p for each row of d (sims, K): exact enumeration up to 16 clusters,
+    as `clustered.sign_flip`; above, random flips, p = (hits + 1)/(R + 1) (`clustered.sign_flip`
+    itself stays exact for every K)."""
     k = d.shape[1]
     observed = np.abs(d.sum(1))
     if k <= 16:

@@ -1,4 +1,4 @@
-"""Confidence intervals for a success rate."""
+"""Confidence intervals for a success rate, and for a paired difference of two rates."""
 
 from __future__ import annotations
 

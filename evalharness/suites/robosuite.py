@@ -53,7 +53,7 @@ def quiet_robosuite_logs() -> None:
 
 
 # Installed when this adapter module is imported: the worker forkserver imports it just before
-# robosuite itself (see suites.adapter_modules), so no worker prints the advice either.
+# robosuite itself (see suites.ResolvedSuite.modules), so no worker prints the advice either.
 quiet_robosuite_logs()
 OPTIONS = {"robot", "controller", "camera_obs", "cameras", "camera_size", "control_freq"}
 
