@@ -169,3 +169,18 @@ def test_compare_html_has_the_legend_provenance_and_highlighting(page):
     assert "<table class='prov'>" in html and "class='best'" in html
     assert "a: both succeed, b: only baseline, c: only other, d: both fail" in html
     assert "p_obu Obuchowski" in html  # the clustered p is explained
+
+
+def test_the_page_summarises_the_failed_trials(tmp_path, cli):
+    """A run with error trials: the page lists their messages with counts (the summary was
+    computed from records the report never read, so it was always empty)."""
+    from helpers import write_run
+
+    base, other = tmp_path / "base.mcap", tmp_path / "other.mcap"
+    write_run(base, lambda t: (True, "ok"))
+    write_run(other, lambda t: (True, "error" if t.key.episode == 0 else "ok"))
+    out = tmp_path / "page.html"
+    proc = cli("report", str(base), str(other), "-o", str(out))
+    assert proc.returncode == 0, proc.stderr
+    text = out.read_text()
+    assert "failed trials: 8 (1 distinct error message(s))" in text and "ERROR boom" in text

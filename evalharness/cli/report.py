@@ -61,7 +61,7 @@ def report(
     if output.suffix.lower() not in (".html", ".htm"):
         raise EvalHarnessError(f"-o must be an .html file, got {output.name}")
     check_figures(sweeps, variances)
-    base, *rest = read_runs([baseline, *others])
+    base, *rest = read_runs([baseline, *others], records=True)  # the error summaries
     result = compare_runs(
         base, rest, allow_partial, errors, method, threshold, alpha, labels, inference
     )
