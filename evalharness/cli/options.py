@@ -43,44 +43,27 @@ def _stack(decorators: list[Decorator]) -> Decorator:
     return apply
 
 
-policy_options = _stack(
-    [
-        click.option(
-            "--policy",
-            "policy_spec",
-            required=True,
-            metavar="SPEC",
-            help="plugin:NAME, package.module:attr, path/file.py:attr, or remote:HOST:PORT"
-            " (a policy `evalharness serve` serves; token from $EVALHARNESS_TOKEN).",
-        ),
-        click.option(
-            "--policy-arg",
-            "policy_args",
-            multiple=True,
-            metavar="KEY=VALUE",
-            help='Argument for the policy factory (repeatable; typed: 1, 0.5, true, "text").',
-        ),
-    ]
-)
+def _policy_options(spec_help: str) -> Decorator:
+    return _stack(
+        [
+            click.option("--policy", "policy_spec", required=True, metavar="SPEC", help=spec_help),
+            click.option(
+                "--policy-arg",
+                "policy_args",
+                multiple=True,
+                metavar="KEY=VALUE",
+                help='Argument for the policy factory (repeatable; typed: 1, 0.5, true, "text").',
+            ),
+        ]
+    )
 
-local_policy_options = _stack(  # `serve`: the policy it builds (never a remote: one)
-    [
-        click.option(
-            "--policy",
-            "policy_spec",
-            required=True,
-            metavar="SPEC",
-            help="plugin:NAME, package.module:attr or path/file.py:attr.",
-        ),
-        click.option(
-            "--policy-arg",
-            "policy_args",
-            multiple=True,
-            metavar="KEY=VALUE",
-            help='Argument for the policy factory (repeatable; typed: 1, 0.5, true, "text").',
-        ),
-    ]
+
+policy_options = _policy_options(
+    "plugin:NAME, package.module:attr, path/file.py:attr, or remote:HOST:PORT (a policy"
+    " `evalharness serve` serves; token from $EVALHARNESS_TOKEN)."
 )
+# `serve`: the policy it builds (never a remote: one)
+local_policy_options = _policy_options("plugin:NAME, package.module:attr or path/file.py:attr.")
 
 suite_options = _stack(
     [

@@ -105,3 +105,12 @@ class BatchPolicy(Protocol):
     the reference policies: they evaluate fixed-size padded blocks)."""
 
     def act_batch(self, requests: Sequence[ActRequest]) -> list[np.ndarray]: ...
+
+
+def batched_unless_overridden(policy: Any, base: type, batch: Any) -> Any:
+    """`batch` (an act_batch for the policy service) for an instance of `base`, or None when a
+    subclass changed `act` or `reset`: it is then served as it acts in-process, one trial at a
+    time, never silently bypassed (the fault policies of the tests subclass the oracle)."""
+    cls = type(policy)
+    changed = [name for name in ("act", "reset") if getattr(cls, name) is not getattr(base, name)]
+    return None if changed else batch

@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from evalharness.errors import EvalHarnessError
-from evalharness.policies import ActRequest, TrialContext
+from evalharness.policies import ActRequest, TrialContext, batched_unless_overridden
 
 
 def _metaworld_expert(task: str) -> Any:
@@ -116,12 +116,8 @@ class OraclePolicy:
 
     @property
     def act_batch(self) -> Any:
-        """The batched contract for the policy service, unless a subclass changed `act` or
-        `reset` (it is then served as it acts in-process, one trial at a time)."""
-        cls = type(self)
-        if cls.act is not OraclePolicy.act or cls.reset is not OraclePolicy.reset:
-            return None
-        return self._act_batch
+        """The batched contract for the policy service (see `batched_unless_overridden`)."""
+        return batched_unless_overridden(self, OraclePolicy, self._act_batch)
 
     def _act_batch(self, requests: Sequence[ActRequest]) -> list[np.ndarray]:
         """Served: every trial has its own expert (its state machine) in its state dict, made

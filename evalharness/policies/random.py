@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-from evalharness.policies import ActRequest, TrialContext
+from evalharness.policies import ActRequest, TrialContext, batched_unless_overridden
 
 
 class RandomPolicy:
@@ -26,12 +26,8 @@ class RandomPolicy:
 
     @property
     def act_batch(self) -> Any:
-        """The batched contract for the policy service, unless a subclass changed `act` or
-        `reset` (it is then served as it acts in-process, one trial at a time)."""
-        cls = type(self)
-        if cls.act is not RandomPolicy.act or cls.reset is not RandomPolicy.reset:
-            return None
-        return self._act_batch
+        """The batched contract for the policy service (see `batched_unless_overridden`)."""
+        return batched_unless_overridden(self, RandomPolicy, self._act_batch)
 
     def _act_batch(self, requests: Sequence[ActRequest]) -> list[np.ndarray]:
         """Served: each request's action from its own trial's stream (as `act`)."""

@@ -56,7 +56,7 @@ from evalharness.errors import EvalHarnessError
 from evalharness.policies import ActRequest, TrialContext
 from evalharness.service import protocol as wire
 
-HELLO_TIMEOUT = 5.0  # seconds from connecting to the hello (the HTTP handshake included)
+HELLO_TIMEOUT = 5.0  # seconds from the TCP connection to the hello (the HTTP handshake included)
 IDLE_TIMEOUT = 60.0  # seconds a trial owner of a non-batched policy may stay silent
 WAIT_EVERY = 2.0  # seconds between `wait` frames to a reset queued for a busy policy
 PING_INTERVAL, PING_TIMEOUT = 10.0, 20.0
@@ -329,7 +329,9 @@ class PolicyServer:
         try:
             challenge = {"type": "challenge", "protocol": wire.PROTOCOL_VERSION, "nonce": nonce}
             await ws.send(wire.encode(challenge))
-            frame = await asyncio.wait_for(ws.recv(), HELLO_TIMEOUT)
+            opened = getattr(ws, "opened_at", time.monotonic())
+            left = max(0.1, HELLO_TIMEOUT - (time.monotonic() - opened))
+            frame = await asyncio.wait_for(ws.recv(), left)
             hello = wire.decode_hello(frame)
         except TimeoutError:
             return await self._refuse(ws, peer, f"no hello within {HELLO_TIMEOUT:g} s")
@@ -592,6 +594,7 @@ class PolicyServer:
             """Counted from the TCP connection on; aborted when its unread output grows."""
 
             def connection_made(self, transport: Any) -> None:
+                self.opened_at = time.monotonic()  # the hello is due HELLO_TIMEOUT from here
                 super().connection_made(transport)
                 gate.admit(self)
 
