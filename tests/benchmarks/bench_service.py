@@ -101,7 +101,7 @@ def run_once(mode: str, workers: int, ckpt: str, scenario: Path, tmp: Path) -> d
         **os.environ,
         "EVALHARNESS_LATENCY_LOG": str(latency),
         "EVALHARNESS_SERVICE_STATS": str(stats),
-        "EVALHARNESS_TOKEN": "bench",
+        "EVALHARNESS_TOKEN": "bench-token-0123456789",  # serve wants 16+ characters
     }
     out = tmp / f"{mode}-{workers}.mcap"
     base = [sys.executable, "-m", "evalharness", "run", "--suite", str(scenario), "--quiet"]
