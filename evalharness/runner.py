@@ -20,7 +20,7 @@ from evalharness.analysis.failures import ErrorGroup as ErrorGroup  # re-exporte
 from evalharness.analysis.failures import error_groups, format_error_groups
 from evalharness.errors import EvalHarnessError, RunFailed, RunInterrupted
 from evalharness.executors.local import LocalExecutor
-from evalharness.executors.worker import WorkerSpec
+from evalharness.executors.worker import RETRY, WorkerSpec
 from evalharness.outputs import ensure_dir
 from evalharness.policies.loader import close_quietly, policy_identity, policy_modules
 from evalharness.record.reader import Run, read_run
@@ -79,7 +79,6 @@ class RunConfig:
 SERVED_TRIAL_TIMEOUT = 1800.0  # --trial-timeout of a served run that sets none (seconds)
 SERVICE_BREAKER = 3  # trials in a row that cannot reach the policy server: the run stops
 SERVICE_RETRIES = 2  # times one trial is run again after its connection failed
-RETRY = "retry"  # what an on_record callback returns to have its trial run again
 
 
 class ServiceGone(RunFailed):

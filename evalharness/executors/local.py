@@ -20,6 +20,7 @@ from typing import Any
 from evalharness.errors import EvalHarnessError
 from evalharness.executors.worker import (
     MAX_CACHED_ENVS,
+    RETRY,
     WorkerSpec,
     load_worker_suite,
     run_cached,
@@ -128,7 +129,7 @@ def _default_start_method() -> str:
 class LocalExecutor:
     """Run trials in `workers` processes; call `on_record` in the parent for each outcome, in
     completion order. `on_record` may raise to stop the run (workers are then terminated), or
-    return "retry" to have the trial run again (it goes to the front of the queue).
+    return RETRY to have the trial run again (it goes to the front of the queue).
 
     `watch`: (descriptor, callback) pairs; when a descriptor becomes readable (say, the pidfd
     of the policy service process) its callback is called, and may raise to stop the run."""
@@ -225,7 +226,7 @@ class LocalExecutor:
                     elif kind == "result":
                         trial = worker.inflight[0]
                         worker.finished()
-                        if on_record(payload) == "retry":
+                        if on_record(payload) == RETRY:
                             queue.push_front([trial])
                 elif worker.process.sentinel in ready:
                     pool[index] = self._replace(worker, queue, on_record, "worker process died")

@@ -31,7 +31,7 @@ from typing import Any
 
 from evalharness.errors import EvalHarnessError
 from evalharness.executors.local import PREFETCH, _Queue
-from evalharness.executors.worker import WorkerSpec, load_worker_suite, run_cached
+from evalharness.executors.worker import RETRY, WorkerSpec, load_worker_suite, run_cached
 from evalharness.rollout import ERROR, TIMEOUT, TrialRecord
 from evalharness.scenarios import Trial, TrialKey
 from evalharness.seeding import TrialSeeds
@@ -267,7 +267,7 @@ class _Actor:
 class RayExecutor:
     """Run trials on Ray actors (see the module doc). The interface of LocalExecutor."""
 
-    retries_trials = True  # on_record may return "retry"
+    retries_trials = True  # on_record may return RETRY
 
     def __init__(
         self,
@@ -426,7 +426,7 @@ class RayExecutor:
                     trial = actor.inflight[index][1]
                     del actor.inflight[index]
                     actor.running_since = time.monotonic()
-                    if on_record(record) == "retry":
+                    if on_record(record) == RETRY:
                         queue.push_front([trial])
                 self._expire(queue, on_record)
         except BaseException:

@@ -21,6 +21,8 @@ from evalharness.errors import EvalHarnessError
 from evalharness.rollout import ERROR, TrialRecord, run_trial
 from evalharness.scenarios import Trial
 
+RETRY = "retry"  # what an executor's on_record returns to have its trial run again
+
 
 @dataclass(frozen=True)
 class WorkerSpec:

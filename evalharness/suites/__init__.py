@@ -217,20 +217,6 @@ def load_adapter(name: str) -> Suite:
     return resolve(name).load()
 
 
-def adapter_modules(name: str) -> list[str]:
-    """Modules worth importing once before workers fork (see ResolvedSuite.modules)."""
-    info = ADAPTERS.get(name)
-    return [] if info is None else ResolvedSuite(info).modules
-
-
-def check_options(scenario: Scenario) -> None:
-    """Refuse option names the scenario's adapter does not know (an unknown adapter is
-    reported by `resolve` / `load_adapter`)."""
-    info = ADAPTERS.get(scenario.adapter)
-    if info is not None:
-        ResolvedSuite(info).check_options(scenario)
-
-
 def check_tasks(suite: Suite, tasks: list[str], suite_name: str) -> None:
     """Refuse tasks the adapter does not know, with a did-you-mean hint."""
     known = suite.available_tasks()
