@@ -240,16 +240,30 @@ def test_a_queued_reset_is_kept_alive_by_wait_frames():
     try:
         owner = RemotePolicy(f"remote:127.0.0.1:{served.port}", TOKEN)
         owner.reset(context(0))
-        queued = RemotePolicy(f"remote:127.0.0.1:{served.port}", TOKEN, reply_timeout=3.0)
-        done = threading.Event()
-        threading.Thread(target=lambda: (queued.reset(context(1)), done.set()), daemon=True).start()
+        # one connection, one request: a timeout is not hidden by RemotePolicy's reconnection
+        queued = Connection("127.0.0.1", served.port, TOKEN, retries=0, reply_timeout=3.0)
+        reset = {"type": "reset", "trial": "q", "ctx": wire.encode_context(context(1))}
+        outcome = []
+
+        def ask():
+            try:
+                outcome.append(queued.request(reset, "ok")["type"])
+            except Exception as exc:
+                outcome.append(exc)
+
+        threading.Thread(target=ask, daemon=True).start()
         for _ in range(5):  # 5 s of the owner's trial: more than the queued reply timeout
             owner.act({})
             time.sleep(1.0)
-        assert not done.is_set()
+        assert outcome == []  # still queued, not timed out
         owner.trial_metrics()  # the owner's trial ends: the queued one gets the instance
-        assert done.wait(5)
-        assert queued.act({}).shape == (4,)
+        end = time.monotonic() + 5
+        while not outcome and time.monotonic() < end:
+            time.sleep(0.05)
+        assert outcome == ["ok"]
+        act = {"type": "act", "trial": "q", "obs": {}}
+        assert queued.request(act, "action")["action"].shape == (4,)
+        queued.close()
     finally:
         served.stop()
 
