@@ -1,21 +1,23 @@
-"""Developer sessions: `nox -s tests`, `nox -s lint`, `nox -s typecheck`, `nox -s bench`."""
+"""Developer sessions: `nox -s tests`, `nox -s lint`, `nox -s typecheck`, `nox -s bench`,
+`nox -s mutants`."""
 
 import nox
 
 nox.options.sessions = ["lint", "typecheck", "tests"]
 TEST_PLUGIN = "tests/plugins/evalharness-testplugin"
+TEST_INSTALL = (  # what the test suite needs (the README's test command installs the same)
+    "torch==2.13.0",
+    "-e",
+    ".[metaworld,robosuite,learned,plot,replay,ray,test]",
+    "-e",
+    TEST_PLUGIN,
+)
 
 
 @nox.session
 def tests(session: nox.Session) -> None:
     """The test suite on real simulators (what CI runs)."""
-    session.install(
-        "torch==2.13.0",
-        "-e",
-        ".[metaworld,robosuite,learned,plot,replay,ray,test]",
-        "-e",
-        TEST_PLUGIN,
-    )
+    session.install(*TEST_INSTALL)
     session.run("npm", "ci", "--silent", "--prefix", "tests/node", external=True)
     session.run("evalharness", "runtime", "install", "libero")
     session.run("python", "-m", "pytest", "-q", *session.posargs)
@@ -45,3 +47,13 @@ def bench(session: nox.Session) -> None:
     session.run("python", "tests/benchmarks/bench_ray.py")
     session.run("evalharness", "runtime", "install", "libero")
     session.run("python", "tests/benchmarks/bench_libero.py")
+
+
+@nox.session
+def mutants(session: nox.Session) -> None:
+    """Mutation testing (mutmut) of the statistics: the modules and tests of [tool.mutmut] in
+    pyproject.toml; prints the score per module and lists the survivors (not run in CI: about
+    two hours on 2 cores)."""
+    session.install(*TEST_INSTALL, "mutmut==3.8.1")
+    session.run("mutmut", "run", "--max-children", "2", *session.posargs)
+    session.run("python", "tests/mutation_score.py")

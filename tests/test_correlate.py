@@ -92,6 +92,11 @@ def test_spearman_and_kendall_match_scipy_on_the_episode_table(oracle_run, tmp_p
     z = math.atanh(rho)
     assert spearman["low"] == pytest.approx(math.tanh(z - 1.959963984540054 * se), abs=1e-9)
     assert spearman["high"] == pytest.approx(math.tanh(z + 1.959963984540054 * se), abs=1e-9)
+    # and Kendall's: Fisher z with Fieller, Hartley & Pearson's standard error
+    se = math.sqrt(0.437 / (12 - 4))
+    z = math.atanh(tau)
+    assert kendall["low"] == pytest.approx(math.tanh(z - 1.959963984540054 * se), abs=1e-9)
+    assert kendall["high"] == pytest.approx(math.tanh(z + 1.959963984540054 * se), abs=1e-9)
     assert plot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     text = run_cli("correlate", str(oracle_run), "--metric", "obj_to_target", "--by", "trial")
     assert "per trial: n = 24" in text.stdout and "spearman" in text.stdout
@@ -114,8 +119,9 @@ def test_the_reference_policy_records_a_geometric_noise_dose_per_episode(noisy_r
 def test_the_intervals_cover_as_they_say():
     """Seeded simulation: bivariate normal with correlation 0.5, n = 40 as in the study's Fig.
     7a; the population values are 6/pi asin(r/2) (Spearman) and 2/pi asin(r) (Kendall); each
-    95 % interval covers ~95 % (continuous data: what the two standard errors assume)."""
-    from evalharness.analysis.correlate import _fisher_interval
+    95 % interval that `correlate` reports covers ~95 % (continuous data: what the two standard
+    errors assume), from both sides."""
+    from evalharness.analysis.correlate import coefficients
 
     rng = np.random.default_rng(2026)
     n, r, sims = 40, 0.5, 2000
@@ -124,11 +130,9 @@ def test_the_intervals_cover_as_they_say():
     for _ in range(sims):
         x = rng.standard_normal(n)
         y = r * x + math.sqrt(1 - r * r) * rng.standard_normal(n)
-        rho, tau = stats.spearmanr(x, y)[0], stats.kendalltau(x, y)[0]
-        low, high = _fisher_interval(rho, math.sqrt((1 + rho**2 / 2) / (n - 3)), 0.95)
-        cover["rho"] += low <= truth["rho"] <= high
-        low, high = _fisher_interval(tau, math.sqrt(0.437 / (n - 4)), 0.95)
-        cover["tau"] += low <= truth["tau"] <= high
+        rho, tau = coefficients(x, y, 0.95)
+        cover["rho"] += rho.low <= truth["rho"] <= rho.high
+        cover["tau"] += tau.low <= truth["tau"] <= tau.high
     for name, hits in cover.items():
         assert 0.93 <= hits / sims <= 0.97, (name, hits / sims)
 

@@ -142,7 +142,7 @@ def test_hanging_trial_times_out(tmp_path, cli):
         "--workers",
         "2",
         "--trial-timeout",
-        "4",
+        "10",  # generous: a trial that hangs is what must time out, not a slow env build
         "--out",
         str(out),
         "--quiet",

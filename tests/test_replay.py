@@ -106,6 +106,68 @@ def test_replay_failures_reproduces_and_records_every_step(recorded, cli):
     assert any("reproduced" in text for text in logs)
 
 
+VARIED = """
+name = "replay-varied"
+adapter = "metaworld"
+seed = 5
+episodes = 3
+trials = 2
+horizon = 120
+[[tasks]]
+name = "pick-place-v3"
+[[tasks]]
+name = "drawer-close-v3"
+"""
+DIGEST = f"{Path(__file__).with_name('probe_policies.py')}:DigestOracle"
+
+
+def test_replay_reproduces_trials_that_end_differently_step_by_step(tmp_path, cli):
+    """Trials that succeed after different step counts, fail, or reach a stage in some trials
+    only: `replay --all` reproduces each, and the per-trial digest of every observation and
+    action (`probe_policies.DigestOracle`) is the recorded one. A wrong noise or scene seed
+    changes the trajectory and the outcome check sees it (negative control, in-process)."""
+    import dataclasses
+
+    from probe_policies import DigestOracle
+
+    from evalharness.record.reader import trial_key_string
+    from evalharness.replay import compare_outcome, planned_trials
+    from evalharness.rollout import run_trial
+    from evalharness.suites import load_adapter
+
+    suite = tmp_path / "varied.toml"
+    suite.write_text(VARIED)
+    run_file = tmp_path / "run.mcap"
+    proc = cli("run", "--policy", DIGEST, "--policy-arg", "noise_std=0.6", "--suite", str(suite),
+               "-o", str(run_file), "--quiet", "--workers", "2")  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    run = read_run(run_file)
+    outcomes = {(r["success"], r["steps"], json.dumps(r["stages"])) for r in run.records}
+    assert len(outcomes) >= 4 and {s for s, *_ in outcomes} == {True, False}, outcomes
+    out = tmp_path / "all.mcap"
+    proc = cli("replay", str(run_file), "--all", "-o", str(out))
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert f"replayed {len(run.records)} trials: all reproduced" in proc.stdout
+    recorded = {trial_key_string(r): r["metrics"]["trajectory"] for r in run.records}
+    replayed = {trial_key_string(r): r["metrics"]["trajectory"] for r in read_run(out).records}
+    assert replayed == recorded and len(set(recorded.values())) == len(recorded)
+
+    plan = planned_trials(run)
+    adapter = load_adapter("metaworld")
+    envs = {}
+    caught = 0
+    for record in run.records:
+        trial = plan[trial_key_string(record)]
+        env = envs.setdefault(trial.key.task, adapter.make_env(trial.key.task, {}))
+        for field in ("noise", "scene"):
+            seeds = dataclasses.replace(trial.seeds, **{field: getattr(trial.seeds, field) + 1})
+            wrong = dataclasses.replace(trial, seeds=seeds)
+            r = run_trial(wrong, env, DigestOracle(noise_std=0.6), "metaworld")
+            assert r.metrics["trajectory"] != record["metrics"]["trajectory"]
+            caught += bool(compare_outcome(record, r))
+    assert caught >= len(run.records)  # most wrong seeds change the outcome itself
+
+
 COMMITTED = Path(__file__).parent / "fixtures" / "oracle-noisy-mt10.mcap"
 
 

@@ -184,3 +184,48 @@ def test_the_page_summarises_the_failed_trials(tmp_path, cli):
     assert proc.returncode == 0, proc.stderr
     text = out.read_text()
     assert "failed trials: 8 (1 distinct error message(s))" in text and "ERROR boom" in text
+
+
+def test_the_forest_plot_draws_each_difference_where_its_numbers_say(tmp_path, cli):
+    """Read the numbers off the page: on reach-v3 the candidate gains 50 points, on push-v3 it
+    loses 25, pooled +12.5 (the rates are set here). Each row's printed difference is that, and
+    its marker sits at that value on the plot's own axis (from the tick labels): right of zero
+    for a gain, left for a loss."""
+    from helpers import write_run
+
+    base, other = tmp_path / "base.mcap", tmp_path / "other.mcap"
+    write_run(base, lambda t: (t.key.trial < 2, "ok"))  # 2 of 4 trials in every episode
+    write_run(other, lambda t: (t.key.trial < (4 if t.key.task == "reach-v3" else 1), "ok"))
+    out = tmp_path / "page.html"
+    proc = cli("report", str(base), str(other), "-o", str(out))
+    assert proc.returncode == 0, proc.stderr
+    svg = re.search(r"<svg[^>]*aria-label='forest plot'.*?</svg>", out.read_text(), re.S).group(0)
+    labels = re.findall(r"<text x='[\d.]+' y='([\d.]+)' text-anchor='end'[^>]*>([^<]+)</text>", svg)
+    values = dict(
+        re.findall(r"<text x='[\d.]+' y='([\d.]+)' font-size='11'[^>]*>([^<]+)</text>", svg)
+    )
+    marks = {
+        float(y) + float(h) / 2: float(x) + float(w) / 2
+        for x, y, w, h in re.findall(
+            r"<rect x='([-\d.]+)' y='([-\d.]+)' width='([\d.]+)' height='([\d.]+)'", svg
+        )
+    }
+    ticks = [(float(x), float(v)) for x, v in re.findall(
+        r"<text x='([\d.]+)' y='[\d.]+' font-size='11' text-anchor='middle'>([+-]?\d+)</text>", svg)]  # fmt: skip
+    (x0, v0), (x1, v1) = ticks[0], ticks[-1]
+
+    def at(x: float) -> float:  # the axis value (points) under pixel x
+        return v0 + (x - x0) * (v1 - v0) / (x1 - x0)
+
+    expected = {"reach-v3": 50.0, "push-v3": -25.0, "pooled": 12.5}
+    seen = {}
+    for y, label in labels:
+        name = label.strip()
+        shown = float(values[y].split()[0])
+        mark = marks[float(y) - 4]  # the marker is centred on the row's line, the text 4 px below
+        seen[name] = (shown, at(mark))
+    assert set(seen) >= set(expected), seen
+    for name, diff in expected.items():
+        shown, drawn = seen[name]
+        assert shown == pytest.approx(diff, abs=0.05), name
+        assert drawn == pytest.approx(diff, abs=1.0), name

@@ -16,7 +16,9 @@ importable (installed, or a source checkout at ``$ROBOCASA_SRC``): its ``create_
 (and the kwargs it gives ``robosuite.make``), its registry after ``import robocasa``, its object
 sampler called with the adapter's split up to where the missing kitchen assets stop it, and
 ``robosuite.make`` with the adapter's kwargs. Without a tree (CI: RoboCasa is not on PyPI) the
-same cases check that every recorded fact names the release commit it was read at.
+cases are reported as skipped (the adapter is still checked against the recorded facts by the
+tests above, and `test_the_recorded_facts_name_their_sources` checks that every recorded fact
+names the release commit it was read at).
 """
 
 from __future__ import annotations
@@ -183,8 +185,8 @@ def robocasa_tree() -> ModuleType | None:
         sys.path.insert(0, str(Path(src).resolve()))
     elif importlib.util.find_spec("robocasa") is None:
         warnings.warn(
-            "no RoboCasa tree: checked the recorded contract's provenance only"
-            " (set ROBOCASA_SRC to a RoboCasa checkout to verify against its code)",
+            "no RoboCasa tree: the checks against RoboCasa's code are skipped"
+            " (set ROBOCASA_SRC to a RoboCasa checkout to run them)",
             stacklevel=1,
         )
         return None
@@ -419,8 +421,12 @@ CHECKS = {
 
 
 @pytest.mark.parametrize("fact", list(CHECKS))
+def test_the_recorded_facts_name_their_sources(fact):
+    _provenance_is_well_formed(fact)
+
+
+@pytest.mark.parametrize("fact", list(CHECKS))
 def test_against_robocasa_tree(fact, robocasa_tree, monkeypatch):
-    if robocasa_tree is None:
-        _provenance_is_well_formed(fact)
-    else:
-        CHECKS[fact](robocasa_tree, monkeypatch)
+    if robocasa_tree is None:  # said, not passed: CI has no RoboCasa (it is not on PyPI)
+        pytest.skip("no RoboCasa tree here: set ROBOCASA_SRC to a RoboCasa checkout")
+    CHECKS[fact](robocasa_tree, monkeypatch)

@@ -91,10 +91,11 @@ def test_reference_policy_is_identical_in_process_batched_and_remote(
         "-o", str(tmp_path / "svc.mcap"),
     )  # fmt: skip
     assert batched.returncode == 0, batched.stderr
-    # a batch waits (up to 200 ms, less once every open trial waits) for the other worker: on
-    # a loaded machine greedy batching alone may never see both workers' requests at once
+    # a batch waits (up to 2 s, less once every open trial waits) for the other worker: on a
+    # loaded machine greedy batching alone may never see both workers' requests at once, and a
+    # short wait can expire while the other worker resets its env
     with Serve("--policy", "plugin:early_fusion", "--checkpoint", ckpt,
-               "--policy-arg", "geom_noise=0.01", "--max-wait-ms", "200") as server:  # fmt: skip
+               "--policy-arg", "geom_noise=0.01", "--max-wait-ms", "2000") as server:  # fmt: skip
         remote = cli(
             "run", "--policy", server.spec, "--suite", str(scenario), "--quiet",
             "--workers", "2", "-o", str(tmp_path / "remote.mcap"),
@@ -227,10 +228,17 @@ def test_oversized_text_and_abandoned_connections(frame_server):
         "scene_seed": trial.seeds.scene, "noise_seed": trial.seeds.noise, "horizon": 5,
         "action_low": -np.ones(4), "action_high": np.ones(4), "options": {}, "instruction": "",
     }  # fmt: skip
+    server = frame_server.server
+    reset = server.stats.trials
     gone.send(wire.encode({"type": "reset", "trial": "t", "ctx": ctx}))
     gone.send(wire.encode({"type": "act", "trial": "t", "obs": np.zeros(39)}))
     gone.close()
-    time.sleep(0.2)
+    # until the server has taken the reset and let the vanished client's trial go (its reply,
+    # or the act's, went into a closed socket): then it must still answer others
+    deadline = time.monotonic() + 20
+    while (server.stats.trials == reset or server._open) and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert server.stats.trials == reset + 1 and not server._open, server.stats.to_json()
     assert frame_server.alive_and_answering()
 
 

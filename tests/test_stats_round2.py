@@ -425,15 +425,15 @@ def test_intervals_cover_what_their_question_targets():
         _, lo, hi = cluster_robust_difference(za, zb, np.full(k, t))
         cover["cr_diff"] += lo <= truth_gap <= hi
     se = mc_se(0.95, reps)
-    for name, hits in cover.items():
-        assert hits / reps >= 0.95 - 3 * se - 0.01, (name, hits / reps)
+    for name, hits in cover.items():  # from both sides: an interval too wide is wrong too
+        assert 0.95 - 3 * se - 0.01 <= hits / reps <= 0.95 + 3 * se + 0.01, (name, hits / reps)
 
 
 def test_population_gate_holds_its_level():
     """--inference population, one-sided: scenes whose gap varies around 0 (the population null),
-    40 scenes: the gate fails at most alpha of the time."""
+    40 scenes: the gate fails at most alpha of the time (+ 3 MC se), and not far below it."""
     rng = np.random.default_rng(10)
-    reps, k, t = 600, 40, 6
+    reps, k, t = 1500, 40, 6
     fails = 0
     episodes = np.repeat(np.arange(k), t)
     for _ in range(reps):
@@ -445,7 +445,7 @@ def test_population_gate_holds_its_level():
             _pairing(ya, yb, episodes), opts=TableOptions(inference="population")
         )
         fails += not decide(comparison, 0.05).passed
-    assert fails / reps <= 0.05 + 2 * mc_se(0.05, reps)
+    assert 0.02 <= fails / reps <= 0.05 + 3 * mc_se(0.05, reps), fails / reps
 
 
 def test_footnote_no_longer_calls_obuchowski_optimistic(tmp_path, cli):

@@ -6,7 +6,8 @@ from __future__ import annotations
 import ast
 from pathlib import Path
 
-PACKAGE = Path(__file__).parent.parent / "evalharness"
+ROOT = Path(__file__).parent.parent
+PACKAGE = ROOT / "evalharness"
 
 
 def import_graph(package: Path = PACKAGE) -> dict[str, set[str]]:
@@ -146,3 +147,22 @@ def test_every_subpackage_is_in_the_wheel():
         ".".join(p.parent.relative_to(PACKAGE.parent).parts) for p in PACKAGE.rglob("__init__.py")
     }
     assert found - listed == set()
+
+
+def test_the_readmes_nox_sessions_and_the_mutation_config_exist():
+    """Every `nox -s NAME` the README names is a session of noxfile.py, and the mutation run's
+    modules and tests ([tool.mutmut]) are files of this tree."""
+    import fnmatch
+    import re
+    import tomllib
+
+    readme = (ROOT / "README.md").read_text()
+    named = {s for line in re.findall(r"nox -s ([\w ]+)", readme) for s in line.split()}
+    sessions = set(re.findall(r"@nox\.session\ndef (\w+)", (ROOT / "noxfile.py").read_text()))
+    assert {"mutants", "tests", "bench"} <= named and named <= sessions, named - sessions
+    config = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["mutmut"]
+    files = [str(p.relative_to(ROOT)) for p in (ROOT / "evalharness").rglob("*.py")]
+    for pattern in config["only_mutate"]:
+        assert fnmatch.filter(files, pattern), pattern
+    for test in config["pytest_add_cli_args_test_selection"]:
+        assert (ROOT / test).is_file(), test

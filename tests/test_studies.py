@@ -66,6 +66,30 @@ def test_sweep_end_to_end(tiny_checkpoints, tmp_path, cli):
     assert again.returncode == 0 and again.stderr.count(": 0 of 2 trials to run") == 3
 
 
+def test_sweep_picks_the_best_checkpoint_and_confirms_that_one(tmp_path, cli):
+    """Checkpoints of known quality (`probe_policies.ScaledOracle`: the expert's actions scaled
+    by the number in the file; 0 never moves): the sweep must name the one that succeeds, in
+    the JSON, per task, and in the confirmation run."""
+    suite = tmp_path / "reach.toml"
+    suite.write_text(
+        'name = "reach"\nadapter = "metaworld"\nseed = 42\nepisodes = 2\ntrials = 1\n'
+        'horizon = 150\n[[tasks]]\nname = "reach-v3"\n'
+    )
+    for epoch, scale in ((1, "0"), (2, "1"), (3, "0")):
+        (tmp_path / f"ckpt_{epoch}.txt").write_text(scale)
+    policy = f"{Path(__file__).with_name('probe_policies.py')}:ScaledOracle"
+    proc = cli("sweep", "--policy", policy, "--checkpoints", str(tmp_path / "ckpt_{epoch}.txt"),
+               "--epochs", "1,2,3", "--suite", str(suite), "--out-dir", str(tmp_path / "sweep"))  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    report = json.loads((tmp_path / "sweep" / "sweep.json").read_text())
+    rates = {e["epoch"]: e for e in report["epochs"]}
+    assert report["best_epoch"] == 2 and report["best_per_task"] == {"reach-v3": 2}
+    assert report["sweep_estimate"] == 1.0
+    confirm = read_run(report["confirmation"]["run_file"])
+    assert confirm.info["policy"]["checkpoint"].endswith("ckpt_2.txt")
+    assert bool(confirm.trials["success"].all()) and len(rates) == 3
+
+
 def _variance(cli, tmp_path, name, *extra):
     out = tmp_path / name
     suite = tmp_path / "pick-place.toml"  # a short horizon: the noisy oracle often fails

@@ -94,8 +94,6 @@ def _fisher_interval(r: float, se: float, confidence: float) -> tuple[float, flo
 def correlate(
     runs: Sequence[Run], metric: str, by: str = "episode", confidence: float = 0.95
 ) -> Correlation:
-    from scipy import stats
-
     if not 0 < confidence < 1:
         raise EvalHarnessError(f"--confidence must be in (0, 1), got {confidence}")
     table, left_out = unit_table(runs, metric, by)
@@ -108,11 +106,22 @@ def correlate(
     if np.ptp(x) == 0 or np.ptp(y) == 0:
         constant = metric if np.ptp(x) == 0 else "success"
         raise EvalHarnessError(f"{constant} is the same in every {by}: no correlation to test")
+    return Correlation(metric, by, table, coefficients(x, y, confidence), left_out, confidence)
+
+
+def coefficients(
+    x: np.ndarray, y: np.ndarray, confidence: float = 0.95
+) -> tuple[Coefficient, Coefficient]:
+    """Spearman's rho and Kendall's tau-b of x and y (shape (n,), n >= 5) with their p values
+    and Fisher z intervals (see the module doc)."""
+    from scipy import stats
+
+    n = len(x)
     rho, p_rho = stats.spearmanr(x, y)
     tau, p_tau = stats.kendalltau(x, y)
     se_rho = math.sqrt((1 + rho**2 / 2) / (n - 3))
     se_tau = math.sqrt(0.437 / (n - 4))
-    coefficients = (
+    return (
         Coefficient(
             "spearman",
             float(rho),
@@ -128,4 +137,3 @@ def correlate(
             "Fisher z, Fieller SE sqrt(0.437/(n - 4))",
         ),
     )
-    return Correlation(metric, by, table, coefficients, left_out, confidence)

@@ -1,0 +1,336 @@
+"""Numbers, not presence: every value a user reads from the gate, the pooled clustered tests,
+the one-sided McNemar variants, the cluster-robust difference, the planner and the sequential
+monitor, checked against a reference computed here (plain enumeration, published formulas,
+scipy, statsmodels), each chosen so that a plausible bug changes the value (issue 29: these
+bugs survived the suite before)."""
+
+from __future__ import annotations
+
+import math
+import re
+from itertools import product
+
+import numpy as np
+import pandas as pd
+import pytest
+from scipy import stats
+
+from evalharness.compare import Pairing, TableOptions, compare_pairing
+from evalharness.gate import decide
+
+# -- references written here -----------------------------------------------------------------
+
+
+def flip_counts(d: list[int]) -> dict[int, int]:
+    """How many of the 2^K sign vectors give each value of sum eps_k d_k (exact integers)."""
+    counts = {0: 1}
+    for v in d:
+        nxt: dict[int, int] = {}
+        for s, n in counts.items():
+            for t in (s + v, s - v):
+                nxt[t] = nxt.get(t, 0) + n
+        counts = nxt
+    return counts
+
+
+def flip_p(d: list[int], alternative: str) -> float:
+    counts = flip_counts(d)
+    total, observed = 2 ** len(d), sum(d)
+    if alternative == "greater":
+        hits = sum(n for s, n in counts.items() if s >= observed)
+    elif alternative == "less":
+        hits = sum(n for s, n in counts.items() if s <= observed)
+    else:
+        hits = sum(n for s, n in counts.items() if abs(s) >= abs(observed))
+    return hits / total
+
+
+def pairing(rows: list[tuple[str, int, bool, bool]], tasks: tuple[str, ...]) -> Pairing:
+    """A Pairing of (task, episode, success_base, success_other) rows."""
+    frame = pd.DataFrame(
+        {
+            "key": [f"{t}/{e}/{i}" for i, (t, e, _, _) in enumerate(rows)],
+            "task": [r[0] for r in rows],
+            "episode": [r[1] for r in rows],
+            "trial": list(range(len(rows))),
+            "success_base": [r[2] for r in rows],
+            "success_other": [r[3] for r in rows],
+        }
+    )
+    return Pairing(frame, tasks)
+
+
+def p_of(reason: str) -> float:
+    """The p value a check prints (4 significant digits)."""
+    return float(re.search(r"\bp(?:_holm)?=([0-9.e+-]+)", reason).group(1))
+
+
+def scene_outcomes(k: int, t: int, rate_a: float, rate_b: float, seed: int):
+    """Per-scene outcomes of two policies with scene-level rates around rate_a / rate_b."""
+    rng = np.random.default_rng(seed)
+    pa = np.clip(rng.beta(2, 2, size=k) * 2 * rate_a, 0, 1)
+    pb = np.clip(pa - (rate_a - rate_b), 0, 1)
+    u = rng.random((k, t))
+    return u < pa[:, None], rng.random((k, t)) < pb[:, None]
+
+
+# -- the population gate: direction and value ---------------------------------------------------
+
+
+def test_population_gate_fails_a_regression_and_passes_its_mirror():
+    """40 scenes x 6 trials, the candidate far worse: `gate --inference population` must fail
+    with the one-sided sign-flip p of "baseline better" (enumerated here), pass the mirror image
+    (the candidate better), and show the improvement under --require improvement."""
+    k, t = 40, 6
+    ya, yb = scene_outcomes(k, t, 0.42, 0.12, seed=4)
+    rate_a, rate_b = ya.mean(), yb.mean()
+    assert rate_a - rate_b > 0.2  # a large regression: no gate may pass it
+    rows = [("reach-v3", e, bool(ya[e, i]), bool(yb[e, i])) for e in range(k) for i in range(t)]
+    mirror = [(task, e, b, a) for task, e, a, b in rows]
+    d = [int((ya[e] & ~yb[e]).sum() - (~ya[e] & yb[e]).sum()) for e in range(k)]
+    nonzero = [v for v in d if v]
+    opts = TableOptions(inference="population")
+
+    regression = decide(compare_pairing(pairing(rows, ("reach-v3",)), opts=opts), 0.05)
+    pooled = next(c for c in regression.checks if c.name == "pooled")
+    assert not regression.passed and "significant regression" in pooled.reason
+    assert p_of(pooled.reason) == pytest.approx(flip_p(nonzero, "greater"), rel=1e-3)
+    assert p_of(pooled.reason) < 1e-4
+
+    better = compare_pairing(pairing(mirror, ("reach-v3",)), opts=opts)
+    passed = decide(better, 0.05)
+    assert passed.passed
+    check = next(c for c in passed.checks if c.name == "pooled")
+    # H1 "baseline better" is tested: with the candidate far better its p is near 1
+    assert p_of(check.reason) == pytest.approx(flip_p([-v for v in nonzero], "greater"), rel=1e-3)
+    assert p_of(check.reason) > 0.99
+    shown = decide(better, 0.05, require="improvement")
+    assert shown.passed and "significant improvement" in shown.summary
+    assert not decide(compare_pairing(pairing(rows, ("reach-v3",)), opts=opts), 0.05,
+                      require="improvement").passed  # fmt: skip
+    # the two-sided rule: the same table, |sum| enumerated
+    two = decide(compare_pairing(pairing(rows, ("reach-v3",)), opts=opts), 0.05,
+                 alternative="two-sided")  # fmt: skip
+    assert not two.passed
+    pooled = next(c for c in two.checks if c.name == "pooled")
+    assert p_of(pooled.reason) == pytest.approx(flip_p(nonzero, "two-sided"), rel=1e-3)
+
+
+# -- pooled clustered tests: the clusters are (task, episode) -----------------------------------
+
+
+def test_pooled_clustered_tests_use_task_and_episode_as_the_scene():
+    """Two tasks with the same episode numbers: scene (reach, 0) is not scene (push, 0). The
+    pooled Obuchowski, Durkalski and sign-flip p values are computed here from the published
+    formulas over the 2 x 6 scenes; merging the tasks' episodes gives other values (checked, so
+    that the test can tell the two apart)."""
+    rng = np.random.default_rng(7)
+    tasks = ("reach-v3", "push-v3")
+    rows = []
+    for task, shift in zip(tasks, (0.35, -0.25), strict=True):
+        for e in range(6):
+            pa = rng.uniform(0.3, 0.7)
+            pb = float(np.clip(pa - shift + rng.normal(0, 0.1), 0, 1))
+            for _ in range(8):
+                rows.append((task, e, bool(rng.random() < pa), bool(rng.random() < pb)))
+
+    def per_scene(key):
+        b, c, n = {}, {}, {}
+        for r in rows:
+            s = key(r)
+            b[s] = b.get(s, 0) + (r[2] and not r[3])
+            c[s] = c.get(s, 0) + (r[3] and not r[2])
+            n[s] = n.get(s, 0) + 1
+        return [(b[s], c[s], n[s]) for s in b]
+
+    def references(scenes):
+        d = np.array([b - c for b, c, _ in scenes], dtype=float)
+        k = len(d)
+        x2_o = (k - 1) / k * d.sum() ** 2 / (d**2).sum()
+        r = d / np.array([n for *_, n in scenes], dtype=float)
+        x2_d = r.sum() ** 2 / (r**2).sum()
+        return {
+            "obuchowski": stats.chi2.sf(x2_o, 1),
+            "durkalski": stats.chi2.sf(x2_d, 1),
+            "sign-flip": flip_p([int(v) for v in d if v], "two-sided"),
+        }
+
+    right = references(per_scene(lambda r: (r[0], r[1])))
+    merged = references(per_scene(lambda r: r[1]))
+    pooled = compare_pairing(pairing(rows, tasks)).pooled
+    assert pooled.n_clusters == 12
+    for method, p in right.items():
+        assert pooled.clustered_p(method) == pytest.approx(p, rel=1e-9), method
+        assert abs(merged[method] - p) > 0.01, method  # the data tell the two apart
+    assert pooled.p_clustered == pytest.approx(right["obuchowski"], rel=1e-9)
+    per_task = {t.task: t for t in compare_pairing(pairing(rows, tasks)).tasks}
+    assert per_task["push-v3"].n_clusters == 6
+
+
+# -- one-sided McNemar: every method against its formula -----------------------------------------
+
+
+@pytest.mark.parametrize(("b", "c"), [(9, 3), (3, 9), (14, 5), (6, 6), (30, 18), (1, 0)])
+def test_one_sided_mid_p_and_chi_square_match_their_formulas(b, c):
+    """mid-p: P(X > b) + P(X = b) / 2 with X ~ Bin(b + c, 1/2) for H1 b > c (Fagerland et al.
+    2013); chi-square: P(Z >= (b - c) / sqrt(b + c)), no continuity correction. The gate's
+    `--method midp|chi2` one-sided p values are these."""
+    from evalharness.stats.mcnemar import mcnemar_one_sided
+
+    n = b + c
+    midp = stats.binom.sf(b, n, 0.5) + 0.5 * stats.binom.pmf(b, n, 0.5)
+    midp_less = stats.binom.cdf(b - 1, n, 0.5) + 0.5 * stats.binom.pmf(b, n, 0.5)
+    z = (b - c) / math.sqrt(n)
+    got = {m: mcnemar_one_sided(b, c, "greater", m) for m in ("midp", "chi2")}
+    assert got["midp"].p_value == pytest.approx(midp, rel=1e-12)
+    assert got["chi2"].p_value == pytest.approx(stats.norm.sf(z), rel=1e-12)
+    assert mcnemar_one_sided(b, c, "less", "midp").p_value == pytest.approx(midp_less, rel=1e-12)
+    assert mcnemar_one_sided(b, c, "less", "chi2").p_value == pytest.approx(
+        stats.norm.cdf(z), rel=1e-12
+    )
+
+
+def test_gate_method_midp_and_chi2_report_the_one_sided_p():
+    """Through the gate: 14 pairs for the baseline alone, 5 for the candidate alone."""
+    rows = [("reach-v3", i // 5, True, False) for i in range(14)]
+    rows += [("reach-v3", i // 5, False, True) for i in range(5)]
+    rows += [("reach-v3", i // 5, True, True) for i in range(11)]
+    n = 19
+    expected = {
+        "midp": stats.binom.sf(14, n, 0.5) + 0.5 * stats.binom.pmf(14, n, 0.5),
+        "chi2": stats.norm.sf(9 / math.sqrt(n)),
+        "exact": stats.binom.sf(13, n, 0.5),
+    }
+    for method, p in expected.items():
+        opts = TableOptions(method=method, clustered=False)
+        decision = decide(compare_pairing(pairing(rows, ("reach-v3",)), opts=opts), 0.05)
+        pooled = next(c for c in decision.checks if c.name == "pooled")
+        assert p_of(pooled.reason) == pytest.approx(p, rel=1e-3), method  # printed to 4 digits
+        assert decision.passed == bool(p >= 0.05), method
+
+
+# -- the cluster-robust difference: its width ---------------------------------------------------
+
+
+def test_cluster_robust_difference_matches_statsmodels_cluster_ols():
+    """The CR1 interval of the paired difference is the OLS intercept of the per-trial
+    differences with statsmodels' cluster-robust covariance (G/(G-1) correction), t with G - 1
+    degrees of freedom: an independent implementation, to 1e-10."""
+    import statsmodels.api as sm
+
+    from evalharness.stats.clustered import cluster_robust, cluster_robust_difference
+
+    rng = np.random.default_rng(11)
+    k = 25
+    n = rng.integers(3, 9, size=k)
+    scene = np.repeat(np.arange(k), n)
+    pa = rng.uniform(0.2, 0.8, size=k)
+    ya = rng.random(scene.size) < pa[scene]
+    yb = rng.random(scene.size) < np.clip(pa[scene] + 0.1, 0, 1)
+    q = stats.t.ppf(0.975, k - 1)
+    for y, got in (
+        (yb.astype(float) - ya, cluster_robust_difference(
+            np.bincount(scene, ya), np.bincount(scene, yb), n)),
+        (ya.astype(float), cluster_robust(np.bincount(scene, ya), n)),
+    ):  # fmt: skip
+        fit = sm.OLS(y, np.ones(len(y))).fit(cov_type="cluster", cov_kwds={"groups": scene})
+        est, se = float(fit.params[0]), float(fit.bse[0])
+        assert got[0] == pytest.approx(est, abs=1e-12)
+        assert got[1] == pytest.approx(est - q * se, abs=1e-10)
+        assert got[2] == pytest.approx(est + q * se, abs=1e-10)
+
+
+# -- the planner's population test ----------------------------------------------------------------
+
+
+def test_the_planners_sign_flip_is_the_harness_test():
+    """The planner simulates the harness's own two-sided sign-flip: up to 16 scenes its p values
+    equal `clustered.sign_flip` exactly; above, its random flips stay within Monte Carlo error of
+    the exact p."""
+    from evalharness.stats.clustered import sign_flip
+    from evalharness.stats.design import _sign_flip_p
+
+    rng = np.random.default_rng(5)
+    for k in (6, 12, 16):
+        d = rng.integers(-3, 4, size=(40, k))
+        d[:, 0] = np.abs(d[:, 0]) + 1  # some lean, none all zero
+        got = _sign_flip_p(d.astype(float), rng, 1000)
+        want = [sign_flip(np.maximum(r, 0), np.maximum(-r, 0)).p_value for r in d]
+        np.testing.assert_allclose(got, want, rtol=1e-12)
+    d = rng.integers(-2, 3, size=(40, 30)) + (rng.random((40, 1)) < 0.5)
+    resamples = 4000
+    got = _sign_flip_p(d.astype(float), rng, resamples)
+    want = np.array([sign_flip(np.maximum(r, 0), np.maximum(-r, 0)).p_value for r in d])
+    tolerance = 4 * np.sqrt(want * (1 - want) / resamples) + 2 / resamples
+    assert np.all(np.abs(got - want) <= tolerance)
+
+
+def test_the_planners_population_level_is_alpha_two_sided():
+    """No difference between the policies (the population null): the planned population test
+    rejects at most alpha (+3 MC se) and not far below it; a one-sided test would double it."""
+    from evalharness.stats.design import Effect, power
+
+    for scenes in (12, 30):
+        level = power(Effect(0.5, 0.5, dispersion=0.2), scenes, 6, "population", sims=4000,
+                      seed=3)  # fmt: skip
+        se = math.sqrt(0.05 * 0.95 / 4000)
+        assert 0.025 <= level.power <= 0.05 + 3 * se, (scenes, level.power)
+
+
+# -- the sequential monitor: errors carry no evidence -------------------------------------------
+
+
+def e_reference(k: int, n: int) -> float:
+    """The Beta(1/2, 1/2) mixture likelihood ratio, from its formula (lgamma)."""
+
+    def log_beta(a: float, b: float) -> float:
+        return math.lgamma(a) + math.lgamma(b) - math.lgamma(a + b)
+
+    return math.exp(log_beta(0.5 + k, 0.5 + n - k) - log_beta(0.5, 0.5) + n * math.log(2))
+
+
+@pytest.mark.parametrize("status", ["error", "timeout"])
+def test_the_sequential_monitor_skips_error_and_timeout_pairs(status):
+    """A candidate whose every other trial is an error (or timeout) while the baseline succeeds:
+    those pairs are excluded, not baseline wins; the e-process moves only on the real
+    discordant pairs, to the value of its formula."""
+    from evalharness.sequential import SequentialMonitor
+
+    keys = [f"k{i}" for i in range(60)]
+    baseline = {k: ("ok", True) for k in keys}
+    monitor = SequentialMonitor(keys, baseline, 0.05, None, "base.mcap", "sha256:x")
+    decision = None
+    for i, key in enumerate(keys):
+        # odd trials fail on the infrastructure; of the real pairs the candidate fails 1 in 10
+        decision = monitor.add(key, status, False) if i % 2 else monitor.add(key, "ok", i % 20 != 0)
+    assert decision is not None
+    assert decision["excluded"] == 30 and decision["discordant"] == 3
+    assert decision["baseline_wins"] == 3
+    assert decision["decision"] == "completed"
+    assert decision["e_value"] == pytest.approx(e_reference(3, 3), rel=1e-12)
+    # and on the baseline's side
+    monitor = SequentialMonitor(keys, {k: (status, False) for k in keys}, 0.05, None, "b", "d")
+    for key in keys:
+        decision = monitor.add(key, "ok", True)
+    assert decision["discordant"] == 0 and decision["excluded"] == 60
+    assert decision["e_value"] == 1.0
+
+
+def test_the_e_value_matches_its_formula_and_rejects_on_the_right_side():
+    from evalharness.sequential import SequentialMonitor
+    from evalharness.stats.sequential import e_value
+
+    for k, n in product((0, 3, 10, 17), (17, 25, 40)):
+        if k <= n:
+            assert e_value(k, n) == pytest.approx(e_reference(k, n), rel=1e-10)
+    keys = [f"k{i}" for i in range(40)]
+    monitor = SequentialMonitor(keys, {k: ("ok", True) for k in keys}, 0.05, None, "b", "d")
+    decision = None
+    for key in keys:
+        decision = monitor.add(key, "ok", False)
+        if decision:
+            break
+    # all discordant pairs favour the baseline: E first reaches 20 at the smallest such n
+    first = next(n for n in range(1, 41) if e_reference(n, n) >= 20)
+    assert decision["decision"] == "rejected" and decision["direction"] == "baseline better"
+    assert decision["discordant"] == first
