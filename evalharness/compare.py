@@ -154,6 +154,7 @@ class Comparison:
     pooled: TableResult
     pairing: Pairing = field(repr=False)
     sequential: dict[str, Any] | None = None  # the other run stopped sequentially: its decision
+    noise: str | None = None  # when a side's policy noise was not controlled: what that means
 
 
 @dataclass(frozen=True)
@@ -378,6 +379,28 @@ def label_runs(runs: Sequence[Run], labels: Sequence[str] = ()) -> list[Run]:
     return [replace(run, name=name) for run, name in zip(runs, names, strict=True)]
 
 
+CONTROLLED = "controlled"
+
+
+def noise_control(run: Run) -> str:
+    """Whether the run's policy drew its noise from the trial's seed ("controlled": our own
+    policies and protocol) or not ("not controlled": an openpi server samples its own)."""
+    return str(run.info.get("noise") or run.info["policy"].get("noise") or CONTROLLED)
+
+
+def noise_note(baseline: Run, other: Run) -> str | None:
+    """None when both runs' policy noise was seeded from the trials; else what the p value
+    then means."""
+    loose = [r.label for r in (baseline, other) if noise_control(r) != CONTROLLED]
+    if not loose:
+        return None
+    return (
+        f"noise not controlled in {' and '.join(loose)} (its server draws the policy's noise):"
+        " the pairs share the scenes, not the noise; the paired test stays valid, but it removes"
+        " less variance than with common random numbers"
+    )
+
+
 def compare_runs(
     baseline: Run,
     others: Sequence[Run],
@@ -408,7 +431,9 @@ def compare_runs(
         pairing = pair_runs(baseline, run, allow_partial or decision is not None, errors)
         opts = TableOptions(method, threshold, confidence=1 - alpha, inference=inference)
         comparison = compare_pairing(pairing, run.label, opts)
-        comparisons.append(replace(comparison, sequential=decision))
+        comparisons.append(
+            replace(comparison, sequential=decision, noise=noise_note(baseline, run))
+        )
     stages = []
     names = stage_names(baseline.trials)
     tests = []

@@ -221,6 +221,8 @@ def decide(
         checks.append(_check(t, require, alpha, adjusted, label, how))
     checks += untested
     warnings = [f"the p values answer {QUESTIONS[pooled.inference]}", *notes]
+    if comparison.noise is not None:
+        warnings.append(comparison.noise)
     weak = underpowered(pooled, alpha, require, threshold, alternative)
     if weak is not None:
         warnings.append(weak)

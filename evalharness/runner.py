@@ -67,6 +67,7 @@ class RunConfig:
     policy_gpus: float = 0.0  # GPUs of the policy service actor (--executor ray)
     policy_instances: int = 1  # --policy-service, a policy without act_batch: copies served
     reply_timeout: float | None = None  # a served policy: seconds per reply (None: the default)
+    allow_remote: bool = False  # an openpi: policy on a host that is not loopback
     # what the suite's adapter is, asked of the registry once (by the CLI; None: by prepare)
     resolved: ResolvedSuite | None = field(default=None, compare=False, repr=False)
 
@@ -161,13 +162,17 @@ def run_info(
             "protocol": served["protocol"],
             "batching": served["batching"],
         }
+        if cfg.policy.startswith("openpi:"):
+            service["mode"] = "openpi"
         if not cfg.policy_service:
-            service["address"] = cfg.policy.removeprefix("remote:")
+            service["address"] = cfg.policy.partition(":")[2]
     return {
         "schema_version": SCHEMA_VERSION,
         "harness_version": __version__,
         "policy": policy,
         "service": service,
+        # whether the policy's noise came from the trials' seeds (common random numbers)
+        "noise": str(policy.get("noise") or "controlled"),
         "suite": {
             "name": sc.name,
             "adapter": sc.adapter,
@@ -280,7 +285,11 @@ def _without(run: Run, keys: set[str]) -> Run:
 
 
 def _check_policy(policy: Any, cfg: RunConfig) -> None:
-    """Ask the policy whether it can run this suite's tasks (its optional `validate`)."""
+    """Ask the policy whether it can run this suite's tasks (its optional `validate`, and an
+    openpi client's `check_scenario`: the trials its preset's client would have run)."""
+    check = getattr(policy, "check_scenario", None)
+    if callable(check):
+        check(cfg.scenario.adapter, cfg.scenario.trials(cfg.repeat))
     validate = getattr(policy, "validate", None)
     if not callable(validate):
         return
@@ -306,11 +315,16 @@ def _runtime_of(cfg: RunConfig) -> Any:
     return get_runtime(name).require(f"the {cfg.scenario.adapter} suite")
 
 
-def _reads_images(policy: str) -> bool:
+def _reads_images(policy: str, args: Mapping[str, Any] | None = None) -> bool:
     """Whether the policy reads camera images (a plugin class may say `needs_images = False`;
-    a remote policy is assumed to)."""
+    a remote policy is assumed to; an openpi client's preset says)."""
     if policy.startswith("remote:"):
         return True
+    if policy.startswith("openpi:"):
+        from evalharness.policies.openpi import PRESETS
+
+        preset = PRESETS.get(str((args or {}).get("preset", "libero")))
+        return preset is None or preset.needs_images
     from evalharness.policies.loader import resolve_policy
 
     return bool(getattr(resolve_policy(policy), "needs_images", True))
@@ -320,7 +334,7 @@ def check_ignored_options(cfg: RunConfig) -> None:
     """Refuse an option that would do nothing in this run, rather than silently run otherwise
     than the user asked (say, locally when a cluster address was given)."""
     defaults = RunConfig(cfg.policy, cfg.scenario, cfg.out)
-    remote = cfg.policy.startswith("remote:")
+    remote = cfg.policy.startswith(("remote:", "openpi:"))
     served = cfg.policy_service or (cfg.adapter.implies_service and not remote)
     if cfg.ray_address is not None and cfg.executor != "ray":
         raise EvalHarnessError(
@@ -371,26 +385,46 @@ def prepare(cfg: RunConfig) -> PreparedRun:
             " trials with `evalharness record`"
         )
     remote = cfg.policy.startswith("remote:")
+    openpi = cfg.policy.startswith("openpi:")
     runtime = _runtime_of(cfg)
-    if runtime is not None and not remote and not cfg.policy_service:
+    if runtime is not None and not remote and not openpi and not cfg.policy_service:
         # the policy stays in this environment, served to the runtime's workers
         cfg = replace(cfg, policy_service=True)
-    if cfg.policy_service and remote:
-        raise EvalHarnessError("--policy-service serves a local policy; remote: is served already")
+    if cfg.policy_service and (remote or openpi):
+        kind = "remote:" if remote else "openpi:"
+        raise EvalHarnessError(f"--policy-service serves a local policy; {kind} is served already")
     check_ignored_options(cfg)
+    if openpi:
+        from evalharness.policies.openpi import check_host
+
+        check_host(cfg.policy, cfg.allow_remote)
+    elif cfg.allow_remote:
+        raise EvalHarnessError(
+            "--allow-remote lets an openpi: policy be reached on a non-loopback host; this run"
+            " has none (a remote: server proves itself with its token)"
+        )
+    if openpi and cfg.checkpoint is not None:
+        raise EvalHarnessError(
+            "an openpi policy's checkpoint is its server's (serve_policy.py); --checkpoint does"
+            " not reach it"
+        )
     if remote and (cfg.checkpoint is not None or cfg.policy_args):
         raise EvalHarnessError(
             "a remote policy's checkpoint and arguments are the server's: pass them to"
             " `evalharness serve`, not to the client"
         )
     notes: list[str] = []
-    if (remote or cfg.policy_service) and cfg.trial_timeout is None:
+    if (remote or openpi or cfg.policy_service) and cfg.trial_timeout is None:
         cfg = replace(cfg, trial_timeout=SERVED_TRIAL_TIMEOUT)
         notes.append(
             f"trial timeout: {SERVED_TRIAL_TIMEOUT:g} s, as for every served policy (set"
             " another with --trial-timeout)"
         )
     trials = cfg.scenario.trials(cfg.repeat)
+    if any(t.options.get("camera_obs") for t in trials):
+        # MuJoCo picks its OpenGL when it is imported (in the workers' forkserver, before any
+        # env exists): offscreen EGL unless the user chose another
+        os.environ.setdefault("MUJOCO_GL", "egl")
     service: Any = None
     executor: Any = None
     try:
@@ -433,6 +467,18 @@ def prepare(cfg: RunConfig) -> PreparedRun:
                 cfg.reply_timeout,
             )
             preload = adapter.modules
+        elif openpi:  # every worker is an openpi client with its own connection
+            spec = WorkerSpec(
+                cfg.scenario.adapter,
+                cfg.policy,
+                None,
+                dict(cfg.policy_args),
+                None,
+                None,
+                _reads_images(cfg.policy, cfg.policy_args),
+                cfg.reply_timeout,
+            )
+            preload = adapter.modules
         else:
             spec = WorkerSpec(
                 cfg.scenario.adapter, cfg.policy, cfg.checkpoint, dict(cfg.policy_args)
@@ -461,10 +507,17 @@ def prepare(cfg: RunConfig) -> PreparedRun:
             raise EvalHarnessError(str(exc)) from None
         try:
             _check_policy(policy, cfg)
-            served = policy.identity if service is not None or remote else None
+            served = policy.identity if service is not None or remote or openpi else None
         finally:
             close_quietly(policy)
-        if served is not None and not served["batching"].get("batched", True):
+        if openpi:
+            notes.append(
+                "noise not controlled: the openpi server draws its policy's noise itself, so"
+                " paired runs share the scenes but not the noise (see the README)"
+            )
+            assert served is not None
+            notes += [f"not as openpi's client: {d}" for d in served["served"]["deviations"]]
+        elif served is not None and not served["batching"].get("batched", True):
             n = int(served["batching"].get("instances") or 1)
             notes.append(
                 f"the served policy has no act_batch: it runs {n} trial(s) at a time"

@@ -8,6 +8,9 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
+# MuJoCo picks its OpenGL at import: offscreen EGL for the in-process camera tests (as `run`
+# and `replay` set it for their workers)
+os.environ.setdefault("MUJOCO_GL", "egl")
 # `nox -s mutants` runs the tests in mutmut's copy of the tree (ROOT is mutants/): subprocesses
 # import the mutated copy too, and the commands that run no simulation run in this process, so
 # that mutmut sees which test reaches which function (it records that in-process only).

@@ -5,6 +5,8 @@ in the main environment): env-level checks on real LIBERO envs, printed as one J
     <runtime python> -I tests/libero_probe.py loop SCENARIO.toml NOISE_STD
     <runtime python> -I tests/libero_probe.py tasks
     <runtime python> -I tests/libero_probe.py cameras TASK SIZE|default|off STEPS [RESETS]
+    <runtime python> -I tests/libero_probe.py raw-obs SCENARIO.toml OUT_DIR
+    <runtime python> -I tests/libero_probe.py openpi-seeding TASK
 """
 
 from __future__ import annotations
@@ -176,8 +178,84 @@ def cameras(task: str, size: str, steps: int, resets: int = 1) -> dict:
     }
 
 
+def raw_obs(path: str, out: str) -> dict:
+    """The raw observation each trial of the scenario starts from (after the reset and the wait
+    steps), as the adapter hands it to a policy: OUT/<n>.npz, n in plan order, with the
+    instruction."""
+    suite = LiberoSuite()
+    trials = parse_scenario(Path(path).read_text(), Path(path).name).trials()
+    envs: dict = {}
+    for n, trial in enumerate(trials):
+        env = envs.setdefault(trial.key.task, suite.make_env(trial.key.task, trial.options))
+        obs = env.reset(trial)
+        keys = ("agentview_image", "robot0_eye_in_hand_image", "robot0_eef_pos",
+                "robot0_eef_quat", "robot0_gripper_qpos")  # fmt: skip
+        np.savez(Path(out) / f"{n}.npz", instruction=env.instruction,
+                 **{k: np.asarray(obs[k]) for k in keys})  # fmt: skip
+    for env in envs.values():
+        env.close()
+    return {"trials": len(trials)}
+
+
+def openpi_seeding(task: str) -> dict:
+    """openpi's LIBERO loop written out (examples/libero/main.py@15a9616: one env per task,
+    env.seed(7), then for each episode in order env.reset(), env.set_init_state(states[e]), 10
+    no-op steps) against the adapter with env_seed = 7 running the same episodes in another
+    order: the observations must be identical, images included; and with the default seeding
+    (per trial, from the scene seed) they differ."""
+    from libero.libero.envs import OffScreenRenderEnv
+
+    from evalharness.suites.libero import NOOP, _libero_root
+
+    info = task_table()[task]
+    root = _libero_root()
+    states = load_init_states(root / "init_files" / info["suite"] / f"{task}.pruned_init")
+    env = OffScreenRenderEnv(
+        bddl_file_name=str(root / "bddl_files" / info["suite"] / f"{task}.bddl"),
+        camera_heights=256, camera_widths=256,
+    )  # fmt: skip
+    env.seed(7)
+    theirs = []
+    for episode in range(2):
+        env.reset()
+        obs = env.set_init_state(states[episode])
+        for _ in range(10):
+            obs, _, _, _ = env.step(NOOP)
+        theirs.append(obs)
+    env.close()
+    suite = LiberoSuite()
+    out: dict = {}
+    for seeding in (7, "scene"):
+        text = scenario_text([task], 2, 1, 10).replace("camera_obs = false", "camera_obs = true")
+        text = text.replace("[options]\n", f"[options]\nenv_seed = {json.dumps(seeding)}\n")
+        trials = parse_scenario(text, "probe.toml").trials()
+        ours = suite.make_env(task, trials[0].options)
+        equal = {}
+        for trial in (trials[1], trials[0]):  # episode 1 first: the cache, not the order, decides
+            obs = ours.reset(trial)
+            ref = theirs[trial.key.episode]
+            equal[trial.key.episode] = {
+                k: bool(np.array_equal(np.asarray(obs[k]), np.asarray(ref[k])))
+                for k in (
+                    "agentview_image",
+                    "robot0_eye_in_hand_image",
+                    "robot0_eef_pos",
+                    "robot0_gripper_qpos",
+                )
+            }
+        ours.close()
+        out[str(seeding)] = equal
+    return out
+
+
 if __name__ == "__main__":
     mode, args = sys.argv[1], sys.argv[2:]
+    if mode == "openpi-seeding":
+        print(json.dumps(openpi_seeding(args[0])))
+        sys.exit(0)
+    if mode == "raw-obs":
+        print(json.dumps(raw_obs(args[0], args[1])))
+        sys.exit(0)
     if mode == "determinism":
         result = determinism(args[0], float(args[1]))
     elif mode == "loop":

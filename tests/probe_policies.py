@@ -48,3 +48,22 @@ class ScaledOracle(OraclePolicy):
 
     def act(self, obs):
         return self.scale * super().act(obs)
+
+
+class ImageDigestOracle(DigestOracle):
+    """`DigestOracle` that asks for images (a policy that reads cameras), so the digest covers
+    every rendered pixel; its ``image_shape`` metrics say what it was given."""
+
+    needs_images = True
+
+    def act(self, obs):
+        self._shape = {k: v.shape for k, v in obs.items() if k.endswith("_image")}
+        return super().act(obs)
+
+    def trial_metrics(self):
+        shapes = sorted(self._shape.items())
+        return {
+            **super().trial_metrics(),
+            "images": float(len(shapes)),
+            "image_pixels": float(sum(h * w * c for _, (h, w, c) in shapes)),
+        }

@@ -59,8 +59,9 @@ def _policy_options(spec_help: str) -> Decorator:
 
 
 policy_options = _policy_options(
-    "plugin:NAME, package.module:attr, path/file.py:attr, or remote:HOST:PORT (a policy"
-    " `evalharness serve` serves; token from $EVALHARNESS_TOKEN)."
+    "plugin:NAME, package.module:attr, path/file.py:attr, remote:HOST:PORT (a policy"
+    " `evalharness serve` serves; token from $EVALHARNESS_TOKEN), or openpi:HOST:PORT (an"
+    " openpi policy server; --policy-arg preset=libero|raw)."
 )
 # `serve`: the policy it builds (never a remote: one)
 local_policy_options = _policy_options("plugin:NAME, package.module:attr or path/file.py:attr.")
@@ -169,9 +170,15 @@ service_options = _stack(
             type=FiniteFloatRange(min=0, min_open=True),
             default=None,
             metavar="SECONDS",
-            help="A served policy (remote: or --policy-service) that does not answer a request"
-            " in this long fails the trial (default 120; a stopped server is found sooner by"
-            " pings).",
+            help="A served policy (remote:, openpi: or --policy-service) that does not answer"
+            " a request in this long fails the trial (default 120; a stopped server is found"
+            " sooner by pings).",
+        ),
+        click.option(
+            "--allow-remote",
+            is_flag=True,
+            help="Let an openpi: policy be reached on a host that is not loopback (openpi"
+            " servers have no token: observations and actions cross the network in clear).",
         ),
         click.option(
             "--policy-gpus",

@@ -85,6 +85,16 @@ def _rates(value: str | None) -> tuple[float, float] | None:
 )
 @click.option("--sims", type=click.IntRange(min=100), default=2000, show_default=True)
 @click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True)
+@click.option(
+    "--noise",
+    type=click.Choice(["controlled", "not-controlled"]),
+    default="controlled",
+    show_default=True,
+    help="Whether both policies draw their noise from the trial's seed (common random numbers;"
+    " every plugin and `serve`d policy does). not-controlled (an openpi server): a pair's two"
+    " trials share only the scene, so their outcomes are independent given it; --discordance"
+    " cannot be set then, and a pilot's is not used.",
+)
 @click.option("--json", "as_json", is_flag=True, help="Print the plan as JSON.")
 def plan(
     p10: float | None,
@@ -103,6 +113,7 @@ def plan(
     inference: str,
     sims: int,
     seed: int,
+    noise: str,
     as_json: bool,
 ) -> None:
     """Plan a paired comparison.
@@ -127,6 +138,21 @@ def plan(
             effect = None
     except ValueError as exc:
         raise EvalHarnessError(str(exc)) from None
+    if noise == "not-controlled":
+        if discordance is not None:
+            raise EvalHarnessError(
+                "--discordance with --noise not-controlled: without common noise a pair agrees"
+                " only through its scene (--dispersion), so the trials are independent given it"
+            )
+        if effect is not None and effect.discordance is not None:  # a pilot's estimate
+            from dataclasses import replace
+
+            effect = replace(effect, discordance=None)  # independent given the scene
+        click.echo(
+            "note: noise not controlled: a pair's trials share only their scene, independent"
+            " given it (discordance: independent)",
+            err=True,
+        )
     design_mode = scenes is not None or budget is not None or pilot is not None
     if not design_mode:
         if effect is not None:

@@ -58,6 +58,14 @@ class TrialContext:
         return int(self.action_low.shape[0])
 
 
+def state_of(obs: Any) -> Any:
+    """The state vector of an observation: ``obs["state"]`` when the suite gives a dict with
+    one (Meta-World with ``camera_obs``), else the observation itself."""
+    if isinstance(obs, Mapping) and "state" in obs:
+        return obs["state"]
+    return obs
+
+
 @runtime_checkable
 class Policy(Protocol):
     """What a policy implements. `act` may return one action of shape (action_dim,) or an

@@ -219,8 +219,8 @@ def code_identity(spec: str) -> dict[str, Any]:
     from importlib.metadata import PackageNotFoundError, version
 
     identity: dict[str, Any] = {}
-    if spec.startswith("remote:"):
-        return identity  # the server reports the served policy's identity (see service/)
+    if spec.startswith(("remote:", "openpi:")):
+        return identity  # the server (or the openpi client) reports the identity
     if spec.startswith("plugin:"):
         ep = _entry_points().get(spec.removeprefix("plugin:"))
         if ep is not None:
@@ -323,6 +323,21 @@ def build_policy(
         from evalharness.service.client import REPLY_TIMEOUT, RemotePolicy
 
         return RemotePolicy(spec, token, connect_wait, reply_timeout or REPLY_TIMEOUT)
+    if spec.startswith("openpi:"):
+        from evalharness.policies.openpi import OpenPIPolicy
+
+        if checkpoint is not None:
+            raise EvalHarnessError(
+                "an openpi policy's checkpoint is its server's (serve_policy.py); --checkpoint"
+                " does not reach it"
+            )
+        try:
+            return OpenPIPolicy(spec, reply_timeout=reply_timeout, **dict(args or {}))
+        except TypeError as exc:
+            raise EvalHarnessError(
+                f"openpi policy arguments: {exc} (it takes preset=NAME, replan_steps=N and"
+                " max_steps=N)"
+            ) from None
     factory = resolve_policy(spec)
     kwargs = dict(args or {})
     try:

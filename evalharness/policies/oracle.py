@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from evalharness.errors import EvalHarnessError
-from evalharness.policies import ActRequest, TrialContext, batched_unless_overridden
+from evalharness.policies import ActRequest, TrialContext, batched_unless_overridden, state_of
 
 
 def _metaworld_expert(task: str) -> Any:
@@ -105,6 +105,8 @@ class OraclePolicy:
         self._ctx = ctx
 
     def _act(self, expert: Any, ctx: TrialContext, obs: Any) -> np.ndarray:
+        if ctx.adapter == "metaworld":  # its experts read the 39-d vector
+            obs = state_of(obs)
         action = np.asarray(expert.get_action(obs), dtype=np.float64)
         if self.noise_std > 0:
             action = action + ctx.noise.normal(0.0, self.noise_std, size=action.shape)

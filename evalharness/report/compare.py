@@ -51,6 +51,8 @@ def _notes(c: Comparison) -> list[str]:
         f"NOT TESTED: task {task}: all its {n} pairs excluded (error/timeout on a side)"
         for task, n in p.vanished
     ]
+    if c.noise is not None:
+        notes.append("NOISE: " + c.noise)
     if c.sequential is not None:
         from evalharness.sequential import describe
 
@@ -463,9 +465,10 @@ def report_json(report: CompareReport) -> dict[str, Any]:
             "suite": run.info["suite"]["name"],
             "seed": run.info["seed"],
             "manifest_digest": run.info["suite"]["manifest_digest"],
+            "noise": noise_control(run),
         }
 
-    from evalharness.compare import QUESTIONS
+    from evalharness.compare import QUESTIONS, noise_control
 
     return _clean(
         {
@@ -487,6 +490,7 @@ def report_json(report: CompareReport) -> dict[str, Any]:
                         "excluded_pairs": c.pairing.excluded,
                     },
                     "sequential": c.sequential,
+                    "noise_note": c.noise,
                     "tasks": [_table_json(t, c) for t in c.tasks],
                     "pooled": _table_json(c.pooled, c),
                 }

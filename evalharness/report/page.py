@@ -170,6 +170,8 @@ def render_page(
     ]
     for c in report.comparisons:
         pairing = c.pairing
+        if c.noise is not None:
+            parts.append(f"<p class='note noise'><b>Noise:</b> {escape(c.noise)}</p>")
         parts.append(
             f"<p class='note'>{escape(c.run)}: {len(pairing.frame)} paired trials; errors/timeouts"
             f" {pairing.errors_base} baseline, {pairing.errors_other} other"

@@ -127,6 +127,17 @@ def decode(
 ) -> dict[str, Any]:
     """Parse and check one frame; ProtocolError for anything that is not a message, or that
     holds more than `max_elements` list items and map entries in all."""
+    message = decode_value(frame, max_size, max_elements)
+    if not isinstance(message, dict) or not isinstance(message.get("type"), str):
+        raise ProtocolError("a message is a map with a 'type'")
+    return message
+
+
+def decode_value(
+    frame: bytes | str, max_size: int = DEFAULT_MAX_MESSAGE, max_elements: int = MAX_ELEMENTS
+) -> Any:
+    """One msgpack frame, with the same bounds as `decode`, whatever its value (an openpi
+    server's metadata and replies have no 'type')."""
     if not isinstance(frame, bytes):
         raise ProtocolError("frames are binary msgpack, not text")
     if len(frame) > max_size:
@@ -163,8 +174,6 @@ def decode(
         raise
     except Exception as exc:  # msgpack raises many types for garbage
         raise ProtocolError(f"not a msgpack frame ({type(exc).__name__})") from None
-    if not isinstance(message, dict) or not isinstance(message.get("type"), str):
-        raise ProtocolError("a message is a map with a 'type'")
     return message
 
 

@@ -193,6 +193,14 @@ class ResolvedSuite:
                         f" {key!r}{did_you_mean(key, allowed)}; options are:"
                         f" {', '.join(sorted(allowed))}"
                     )
+        module = importlib.import_module(self.info.target.partition(":")[0])
+        check_values = getattr(module, "check_option_values", None)  # optional, per adapter
+        if callable(check_values):
+            for task in scenario.tasks:
+                try:
+                    check_values({**scenario.options, **task.options})
+                except EvalHarnessError as exc:
+                    raise EvalHarnessError(f"{scenario.source_name}: {exc}") from None
 
 
 def resolve(name: str) -> ResolvedSuite:

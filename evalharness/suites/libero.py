@@ -14,7 +14,9 @@ task), set explicitly from the trial key after a reset, as openpi and OpenVLA do
 (`env.reset()` then `env.set_init_state(init_states[e])`), never from a reset counter (LeRobot
 advances it on every reset, so its results depend on the number of parallel envs). Before the
 reset the global NumPy generator is seeded from the scene seed (`env.seed`, which is all LIBERO's
-seed does): LIBERO places fixtures with it, and the flattened state does not cover them. Then
+seed does): LIBERO places fixtures with it, and the flattened state does not cover them (with
+``env_seed = N`` instead, the generator is where openpi's and OpenVLA's loop leaves it:
+``env.seed(N)`` once per task, then one reset per earlier episode; see `_openpi_state`). Then
 `wait_steps` no-op actions ``[0]*6 + [-1]`` let the objects settle (10, as openpi and OpenVLA);
 they are not counted in the horizon. The initial states are read without torch and without
 unpickling arbitrary objects: they are NumPy arrays pickled in torch's zip format, and only
@@ -52,7 +54,7 @@ from evalharness.errors import EvalHarnessError
 from evalharness.scenarios import Scenario, Trial
 from evalharness.suites import StepResult
 
-OPTIONS = {"camera_obs", "cameras", "camera_size", "wait_steps", "control_freq"}
+OPTIONS = {"camera_obs", "cameras", "camera_size", "wait_steps", "control_freq", "env_seed"}
 NOOP = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0])
 INIT_STATES = 50  # per task, in every suite (a test checks the installed files)
 
@@ -176,6 +178,13 @@ class LiberoTaskEnv:
             # robosuite raises past its horizon (1000); the harness ends trials itself
             ignore_done=True,
         )
+        env_seed = options.get("env_seed", "scene")
+        if env_seed != "scene" and (isinstance(env_seed, bool) or not isinstance(env_seed, int)):
+            raise EvalHarnessError(
+                f'libero: env_seed must be "scene" or an integer (openpi\'s: 7), got {env_seed!r}'
+            )
+        self.env_seed = env_seed
+        self._rng_before_reset: list[Any] = []  # env_seed = N: NumPy's state before reset k
         self.target = pick_and_place(task)
         self.stage_names: tuple[str, ...] = ("approach", "grasped", "lifted") if self.target else ()
         self.action_low = -np.ones(7)
@@ -191,7 +200,10 @@ class LiberoTaskEnv:
                 f" episode {episode} does not exist (episodes must be <= {len(self.init_states)})"
             )
         env = self._env
-        env.seed(trial.seeds.scene % 2**32)  # LIBERO's fixture placement uses np.random
+        if self.env_seed == "scene":
+            env.seed(trial.seeds.scene % 2**32)  # LIBERO's fixture placement uses np.random
+        else:
+            np.random.set_state(self._openpi_state(episode))  # noqa: NPY002 (LIBERO's RNG)
         env.reset()
         obs = env.set_init_state(self.init_states[episode])
         for _ in range(self.wait_steps):
@@ -200,6 +212,22 @@ class LiberoTaskEnv:
             self._start_z = float(self._pos(self.target[0])[2])
             self._grasp_offset = self._rim_offset(self.target[0], obs)
         return self._augment(obs)
+
+    def _openpi_state(self, episode: int) -> Any:
+        """NumPy's global state before episode e's reset in openpi's and OpenVLA's LIBERO loop:
+        ``env.seed(N)`` once per task, then episodes 0, 1, ... in order on that env, each one
+        ``env.reset()`` (which draws the fixtures from the global generator; stepping and
+        set_init_state draw nothing). Found by running the resets once per env and caching the
+        states, so that episode e is the same whatever ran before it here."""
+        states = self._rng_before_reset
+        if not states:
+            np.random.seed(int(self.env_seed) % 2**32)  # noqa: NPY002 (LIBERO's own RNG)
+            states.append(np.random.get_state())  # noqa: NPY002
+        while len(states) <= episode:
+            np.random.set_state(states[-1])  # noqa: NPY002
+            self._env.reset()
+            states.append(np.random.get_state())  # noqa: NPY002
+        return states[episode]
 
     def _rim_offset(self, name: str, obs: Mapping[str, Any]) -> np.ndarray:
         """Where to grasp an object wider than the open gripper (a bowl, a plate): on its rim,

@@ -4,7 +4,15 @@ Episode = a task variation: the object and goal placement (Meta-World's ``rand_v
 from the episode's scene seed exactly the way Meta-World draws it (``seeded_rand_vec`` with the
 env's ``np_random``, including its rejection loops), then frozen. Every reset runs
 ``mj_resetData`` (inside gymnasium's MujocoEnv.reset), so no state survives from earlier trials.
-Observations are the 39-d goal-observable vector of the MT benchmarks.
+Observations are the 39-d goal-observable vector of the MT benchmarks. With the option
+``camera_obs = true`` they are a dict: ``state`` (that vector) and, when the policy reads images
+(a plugin says ``needs_images = False`` otherwise), ``<camera>_image`` for each of ``cameras``
+(Meta-World's ``corner``, ``corner2``, ``corner3``, ``corner4``, ``topview``, ``behindGripper``,
+``gripperPOV``; default ``["corner"]``): ``camera_size`` x ``camera_size`` x 3 uint8, upright
+(Meta-World's cameras were authored for mujoco-py's bottom-up images, so MuJoCo's renderer
+gives them upside down and the adapter flips them), rendered offscreen (``MUJOCO_GL``, default
+egl) after the reset and after every step, without shadows, reflections and multisampling (on a
+CPU they cost 10x the rest of the frame).
 """
 
 from __future__ import annotations
@@ -39,15 +47,44 @@ _NO_GRASP = {
     "window-close-v3",
     "window-open-v3",
 }
-OPTIONS = {"goal_observable"}
+OPTIONS = {"goal_observable", "camera_obs", "cameras", "camera_size"}
+CAMERAS = ("corner", "corner2", "corner3", "corner4", "topview", "behindGripper", "gripperPOV")
 
 
 def _default_instruction(task: str) -> str:
     return task.removesuffix("-v3").replace("-", " ")
 
 
+def _camera_options(options: Mapping[str, Any]) -> tuple[bool, list[str], int]:
+    camera_obs = options.get("camera_obs", False)
+    cameras = options.get("cameras", ["corner"])
+    size = options.get("camera_size", 128)
+    if not isinstance(camera_obs, bool):
+        raise EvalHarnessError(f"metaworld: camera_obs must be true or false, got {camera_obs!r}")
+    if (
+        not isinstance(cameras, list)
+        or not cameras
+        or not all(isinstance(c, str) and c in CAMERAS for c in cameras)
+        or len(set(cameras)) != len(cameras)
+    ):
+        raise EvalHarnessError(
+            f"metaworld: cameras must be a list of distinct names from {', '.join(CAMERAS)};"
+            f" got {cameras!r}"
+        )
+    if isinstance(size, bool) or not isinstance(size, int) or not 16 <= size <= 2048:
+        raise EvalHarnessError(
+            f"metaworld: camera_size must be an integer in 16..2048, got {size!r}"
+        )
+    return camera_obs, cameras, size
+
+
+def check_option_values(options: Mapping[str, Any]) -> None:
+    """Refuse bad camera settings before any trial runs (`ResolvedSuite.check_options`)."""
+    _camera_options(options)
+
+
 class MetaWorldTaskEnv:
-    def __init__(self, task: str, options: Mapping[str, Any]) -> None:
+    def __init__(self, task: str, options: Mapping[str, Any], render: bool = True) -> None:
         from metaworld.env_dict import ALL_V3_ENVIRONMENTS
 
         unknown = set(options) - OPTIONS
@@ -55,8 +92,11 @@ class MetaWorldTaskEnv:
             raise EvalHarnessError(
                 f"metaworld: unknown option(s) {sorted(unknown)}; options are {sorted(OPTIONS)}"
             )
+        self.camera_obs, self.cameras, self.camera_size = _camera_options(options)
+        self.render = self.camera_obs and render  # only for a policy that reads images
         self.task = task
         self._env = ALL_V3_ENVIRONMENTS[task]()
+        self._renderer: Any = None
         self._env._partially_observable = not bool(options.get("goal_observable", True))
         try:  # recompute the observation space after changing observability
             del self._env.sawyer_observation_space
@@ -85,13 +125,45 @@ class MetaWorldTaskEnv:
         obs, _ = env.reset()
         env._freeze_rand_vec = True
         self._info = {}
+        return self._observe(obs)
+
+    def _observe(self, state: np.ndarray) -> Any:
+        if not self.camera_obs:
+            return state
+        obs: dict[str, Any] = {"state": state}
+        if self.render:
+            if self._renderer is None:
+                self._renderer = self._make_renderer()
+            import mujoco
+
+            for camera in self.cameras:
+                self._renderer.update_scene(self._env.data, camera=camera)
+                flags = self._renderer.scene.flags  # shadows and reflections: 10x the CPU time
+                flags[mujoco.mjtRndFlag.mjRND_SHADOW] = flags[
+                    mujoco.mjtRndFlag.mjRND_REFLECTION
+                ] = 0
+                obs[f"{camera}_image"] = np.ascontiguousarray(self._renderer.render()[::-1])
         return obs
+
+    def _make_renderer(self) -> Any:
+        import mujoco
+
+        size = self.camera_size
+        self._env.model.vis.quality.offsamples = 0  # no multisampling (a visual setting only)
+        try:
+            return mujoco.Renderer(self._env.model, size, size)
+        except Exception as exc:  # no OpenGL context: MUJOCO_GL was unset when mujoco loaded
+            raise EvalHarnessError(
+                f"metaworld: cannot render cameras ({type(exc).__name__}: {exc}); set"
+                " MUJOCO_GL=egl (or osmesa) before the simulator is imported"
+            ) from None
 
     def step(self, action: np.ndarray) -> StepResult:
         obs, _reward, _terminated, _truncated, info = self._env.step(
             np.asarray(action, dtype=np.float32)
         )
         self._info = info
+        obs = self._observe(obs)
         stages = {}
         if self._approach:
             stages["near_object"] = bool(info["near_object"])
@@ -112,7 +184,7 @@ class MetaWorldTaskEnv:
         goal (positions from the observation: hand 0:3, object 4:7, goal 36:39). The object's
         frame has no rotation: Meta-World's tasks fill the observation's quaternion in two
         conventions (MuJoCo's w x y z, or scipy's x y z w), so it cannot be read uniformly."""
-        o = np.asarray(obs, dtype=np.float64)
+        o = np.asarray(obs["state"] if isinstance(obs, Mapping) else obs, dtype=np.float64)
         w, x, y, z = (float(v) for v in self._env.data.body("hand").xquat)
         identity = (0.0, 0.0, 0.0, 1.0)
         out = {"hand": (o[0:3], (x, y, z, w)), "object": (o[4:7], identity)}
@@ -125,6 +197,8 @@ class MetaWorldTaskEnv:
         return {"obj_to_target": float(self._info.get("obj_to_target", np.nan))}
 
     def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
         self._env.close()
 
 
@@ -134,13 +208,19 @@ class MetaWorldSuite:
     def __init__(self) -> None:
         import metaworld  # noqa: F401  (ModuleNotFoundError -> install hint in load_adapter)
 
+        self.cameras = True
+
+    def without_cameras(self) -> None:
+        """The policy reads no images: observations keep their dict shape without them."""
+        self.cameras = False
+
     def available_tasks(self) -> list[str]:
         from metaworld.env_dict import ALL_V3_ENVIRONMENTS
 
         return list(ALL_V3_ENVIRONMENTS)
 
     def make_env(self, task: str, options: Mapping[str, Any]) -> MetaWorldTaskEnv:
-        return MetaWorldTaskEnv(task, options)
+        return MetaWorldTaskEnv(task, options, self.cameras)
 
     def versions(self) -> dict[str, str]:
         return {

@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 
 from evalharness.errors import EvalHarnessError
-from evalharness.policies import ActRequest, TrialContext
+from evalharness.policies import ActRequest, TrialContext, state_of
 from evalharness.policies.learned import torch_missing
 from evalharness.policies.learned.tokens import geometric_tokens, visual_tokens
 
@@ -51,6 +51,7 @@ class LearnedPolicy:
     model; bit-identity across devices is not promised."""
 
     variant = ""
+    needs_images = False  # it reads the state vector: suites may skip rendering
 
     def __init__(
         self,
@@ -142,9 +143,10 @@ class LearnedPolicy:
         visual, geometric, eps, tasks = [], [], [], []
         for req in requests:
             self.validate(req.ctx.adapter, (req.ctx.task,))
-            visual.append(visual_tokens(req.obs))
+            obs = state_of(req.obs)  # the state vector, also with camera_obs on
+            visual.append(visual_tokens(obs))
             if self.cfg.variant != "baseline":
-                tokens, rmse = geometric_tokens(req.obs, self.noise_std(req.ctx), req.ctx.noise)
+                tokens, rmse = geometric_tokens(obs, self.noise_std(req.ctx), req.ctx.noise)
                 req.state.setdefault("sq_err", []).append(rmse**2)
                 geometric.append(tokens)
             eps.append(req.ctx.noise.standard_normal((self.cfg.chunk, 4)))
