@@ -8,8 +8,9 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-# MuJoCo picks its OpenGL at import: offscreen EGL for the in-process camera tests (as `run`
-# and `replay` set it for their workers)
+# MuJoCo picks its OpenGL at import: offscreen EGL for the in-process camera tests; the
+# commands the tests run get the user's environment as it was (they must set it themselves)
+USER_GL = os.environ.get("MUJOCO_GL")
 os.environ.setdefault("MUJOCO_GL", "egl")
 # `nox -s mutants` runs the tests in mutmut's copy of the tree (ROOT is mutants/): subprocesses
 # import the mutated copy too, and the commands that run no simulation run in this process, so
@@ -47,13 +48,14 @@ def run_cli(
     command = next((a for a in args if not a.startswith("-")), None)
     if MUTATION_RUN and command in IN_PROCESS:
         return _in_process(args, cwd, env)
+    environ = {k: v for k, v in os.environ.items() if k != "MUJOCO_GL" or USER_GL is not None}
     return subprocess.run(
         [sys.executable, "-m", "evalharness", *args],
         cwd=cwd,
         capture_output=True,
         text=True,
         timeout=timeout,
-        env={**os.environ, **(env or {})},
+        env={**environ, **(env or {})},
     )
 
 
