@@ -52,8 +52,9 @@ def bench(session: nox.Session) -> None:
 @nox.session
 def mutants(session: nox.Session) -> None:
     """Mutation testing (mutmut) of the statistics: the modules and tests of [tool.mutmut] in
-    pyproject.toml; prints the score per module and lists the survivors (not run in CI: about
-    two hours on 2 cores)."""
+    pyproject.toml; prints the score per module and lists the survivors. Not run in CI: all
+    4,400 mutants take several hours on 2 cores; `nox -s mutants -- "*__mutmut_*8"` runs one
+    in ten (every mutant whose number ends in 8) and scores those."""
     session.install(*TEST_INSTALL, "mutmut==3.8.1")
     session.run("mutmut", "run", "--max-children", "2", *session.posargs)
-    session.run("python", "tests/mutation_score.py")
+    session.run("python", "tests/mutation_score.py", *session.posargs)

@@ -96,6 +96,11 @@ def run_variance(
     """One run file per (trials per episode, repeat), resumed if present."""
     if repeats < 2:
         raise EvalHarnessError(f"--repeats must be >= 2 to estimate a spread, got {repeats}")
+    if fixed_noise and base.policy.startswith("openpi:"):
+        raise EvalHarnessError(
+            "--fixed-noise repeats the noise a policy draws from the trial's seed; an openpi"
+            " server draws its own (noise not controlled), so its repeats would still differ"
+        )
     ensure_dir(out_dir)
     rows = []
     for n in trials_per_episode:

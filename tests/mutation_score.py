@@ -1,11 +1,15 @@
 """`nox -s mutants`, after `mutmut run`: the mutation score of each module mutmut mutated
 (pyproject.toml, [tool.mutmut]), and the surviving mutants to read (`mutmut show NAME`).
 
+    python tests/mutation_score.py [PATTERN ...]   # only the mutants matching (fnmatch), as
+                                                   # `mutmut run PATTERN ...` ran them
+
 Score = (killed + timeout) / every mutant, "no tests" included: a mutant that no selected test
 reaches is a mutant the suite does not guard. Writes mutants/score.json."""
 
 from __future__ import annotations
 
+import fnmatch
 import json
 import re
 import subprocess
@@ -21,7 +25,7 @@ def module_of(mutant: str) -> str:
     return re.split(r"\.x_|\.xǁ", mutant, maxsplit=1)[0]
 
 
-def main() -> int:
+def main(patterns: list[str]) -> int:
     listing = subprocess.run(
         ["mutmut", "results", "--all", "true"], capture_output=True, text=True, check=True
     ).stdout
@@ -29,7 +33,7 @@ def main() -> int:
     survivors: dict[str, list[str]] = defaultdict(list)
     for line in listing.splitlines():
         name, _, status = line.strip().rpartition(": ")
-        if not name:
+        if not name or (patterns and not any(fnmatch.fnmatch(name, p) for p in patterns)):
             continue
         module = module_of(name)
         counts[module][status] += 1
@@ -59,4 +63,4 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(main(sys.argv[1:]))

@@ -240,6 +240,10 @@ def test_bad_servers_and_addresses_are_one_line_each(tmp_path, cli):
     far = cli(*run, "--policy", "openpi:10.0.0.7:8000", "-o", str(tmp_path / "b.mcap"))
     assert far.returncode == 2 and "--allow-remote" in far.stderr
     assert len(far.stderr.strip().splitlines()) == 1
+    fixed = cli("variance", "--policy", "openpi:127.0.0.1:9", "--policy-arg", "preset=raw",
+                "--suite", "smoke", "--trials-per-episode", "1", "--repeats", "2", "--fixed-noise",
+                "--out-dir", str(tmp_path / "var"))  # fmt: skip
+    assert fixed.returncode == 2 and "noise not controlled" in fixed.stderr, fixed.stderr
     bad = cli(*run, "--policy", "openpi:nowhere", "-o", str(tmp_path / "c.mcap"))
     assert bad.returncode == 2 and "use openpi:HOST:PORT" in bad.stderr
     with OpenPIServer("--mode", "text-metadata") as server:
