@@ -305,3 +305,6 @@ def test_compare_says_when_the_noise_was_not_controlled(tmp_path, cli):
     plugins = cli("compare", str(runs["c"]), str(runs["d"]))
     assert plugins.returncode == 0 and "noise" not in plugins.stdout.lower()
     assert read_run(runs["c"]).info["noise"] == "controlled"
+    shown = cli("inspect", str(runs["a"]))
+    assert "noise:      not controlled" in shown.stdout
+    assert "noise:" not in cli("inspect", str(runs["c"])).stdout

@@ -334,3 +334,24 @@ def test_the_e_value_matches_its_formula_and_rejects_on_the_right_side():
     first = next(n for n in range(1, 41) if e_reference(n, n) >= 20)
     assert decision["decision"] == "rejected" and decision["direction"] == "baseline better"
     assert decision["discordant"] == first
+
+
+def test_the_sequential_budget_stops_at_exactly_max_trials():
+    """--max-trials N: the decision comes after exactly N trials fed, errors included (a
+    mutant that counted two per trial, or stopped one late, survived the suite)."""
+    from evalharness.sequential import SequentialMonitor
+
+    keys = [f"k{i}" for i in range(30)]
+    baseline = {k: ("ok", i % 2 == 0) for i, k in enumerate(keys)}
+    monitor = SequentialMonitor(keys, baseline, 0.05, 10, "b", "d")
+    decisions = [
+        monitor.add(k, "error" if i == 3 else "ok", i % 3 == 0) for i, k in enumerate(keys)
+    ]
+    first = next(i for i, d in enumerate(decisions) if d is not None)
+    assert first == 9  # the tenth trial
+    decision = decisions[first]
+    assert decision["decision"] == "budget" and decision["trials"] == 10
+    assert decision["excluded"] == 1
+    pairs = [(i % 2 == 0, i % 3 == 0) for i in range(10) if i != 3]
+    assert decision["discordant"] == sum(a != b for a, b in pairs)
+    assert decision["baseline_wins"] == sum(a and not b for a, b in pairs)

@@ -91,6 +91,11 @@ def inspect_cmd(path: Path, as_json: bool, repair: Path | None, check: bool) -> 
         f"checkpoint: {pol['checkpoint'] or '-'}"
         + (f" ({pol['checkpoint_digest'][:19]})" if pol.get("checkpoint_digest") else ""),
         f"suite:      {suite['name']} (adapter {suite['adapter']}, {suite['source']})",
+        *(
+            ["noise:      not controlled (the policy's server draws its noise, not the trials')"]
+            if (info.get("noise") or pol.get("noise") or "controlled") != "controlled"
+            else []
+        ),
         f"overrides:  {json.dumps(suite['overrides']) if suite['overrides'] else '-'}",
         f"seed:       {info['seed']}",
         f"manifest:   {suite['manifest_digest']}",
