@@ -4,8 +4,9 @@
     python tests/mutation_score.py [PATTERN ...]   # only the mutants matching (fnmatch), as
                                                    # `mutmut run PATTERN ...` ran them
 
-Score = (killed + timeout) / every mutant, "no tests" included: a mutant that no selected test
-reaches is a mutant the suite does not guard. Writes mutants/score.json."""
+Score = (killed + timeout) / every mutant checked, "no tests" included: a mutant that no
+selected test reaches is a mutant the suite does not guard; mutants not checked yet (a run
+stopped early, or a pattern) are counted apart. Writes mutants/score.json."""
 
 from __future__ import annotations
 
@@ -45,16 +46,17 @@ def main(patterns: list[str]) -> int:
     total: Counter[str] = sum(counts.values(), Counter())
     rows = {**dict(sorted(counts.items())), "all": total}
     print(
-        f"{'module':34} {'mutants':>7} {'killed':>7} {'survived':>8} {'no tests':>8} {'score':>6}"
+        f"{'module':34} {'checked':>7} {'caught':>7} {'survived':>8} {'no tests':>8}"
+        f" {'score':>6} {'unchecked':>9}"
     )
     report = {}
     for module, c in rows.items():
-        n = sum(c.values())
+        n = sum(v for k, v in c.items() if k != "not checked")
         caught = sum(c[s] for s in CAUGHT)
         score = caught / n if n else 0.0
-        report[module] = {**c, "mutants": n, "score": round(score, 4)}
+        report[module] = {**c, "checked": n, "score": round(score, 4)}
         print(f"{module:34} {n:7d} {caught:7d} {c['survived']:8d} {c['no tests']:8d}"
-              f" {100 * score:5.1f}%")  # fmt: skip
+              f" {100 * score:5.1f}% {c['not checked']:9d}")  # fmt: skip
     report["survivors"] = {m: names for m, names in sorted(survivors.items())}
     Path("mutants").mkdir(exist_ok=True)
     Path("mutants/score.json").write_text(json.dumps(report, indent=1) + "\n")
