@@ -14,6 +14,7 @@ import pandas as pd
 from evalharness.errors import EvalHarnessError
 from evalharness.pairing import Pairing as Pairing  # re-exported: compare's input
 from evalharness.pairing import pair_runs as pair_runs
+from evalharness.policies import CONTROLLED
 from evalharness.record.reader import Run
 from evalharness.stats.clustered import (
     ClusteredResult,
@@ -377,9 +378,6 @@ def label_runs(runs: Sequence[Run], labels: Sequence[str] = ()) -> list[Run]:
             raise EvalHarnessError(f"--label values must be distinct, got {names}")
         names = [f"{name} #{i + 1}" for i, name in enumerate(names)]  # one file given twice
     return [replace(run, name=name) for run, name in zip(runs, names, strict=True)]
-
-
-CONTROLLED = "controlled"
 
 
 def noise_control(run: Run) -> str:

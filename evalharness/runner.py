@@ -22,6 +22,7 @@ from evalharness.errors import EvalHarnessError, RunFailed, RunInterrupted
 from evalharness.executors.local import LocalExecutor
 from evalharness.executors.worker import RETRY, WorkerSpec
 from evalharness.outputs import ensure_dir
+from evalharness.policies import CONTROLLED
 from evalharness.policies.loader import close_quietly, policy_identity, policy_modules
 from evalharness.record.reader import Run, read_run
 from evalharness.record.reader import trial_key_string as key_string_of
@@ -172,7 +173,7 @@ def run_info(
         "policy": policy,
         "service": service,
         # whether the policy's noise came from the trials' seeds (common random numbers)
-        "noise": str(policy.get("noise") or "controlled"),
+        "noise": str(policy.get("noise") or CONTROLLED),
         "suite": {
             "name": sc.name,
             "adapter": sc.adapter,
@@ -284,12 +285,12 @@ def _without(run: Run, keys: set[str]) -> Run:
     )
 
 
-def _check_policy(policy: Any, cfg: RunConfig) -> None:
+def _check_policy(policy: Any, cfg: RunConfig, trials: Sequence[Trial]) -> None:
     """Ask the policy whether it can run this suite's tasks (its optional `validate`, and an
     openpi client's `check_scenario`: the trials its preset's client would have run)."""
     check = getattr(policy, "check_scenario", None)
     if callable(check):
-        check(cfg.scenario.adapter, cfg.scenario.trials(cfg.repeat))
+        check(cfg.scenario.adapter, trials)
     validate = getattr(policy, "validate", None)
     if not callable(validate):
         return
@@ -321,9 +322,9 @@ def _reads_images(policy: str, args: Mapping[str, Any] | None = None) -> bool:
     if policy.startswith("remote:"):
         return True
     if policy.startswith("openpi:"):
-        from evalharness.policies.openpi import PRESETS
+        from evalharness.policies.openpi import DEFAULT_PRESET, PRESETS
 
-        preset = PRESETS.get(str((args or {}).get("preset", "libero")))
+        preset = PRESETS.get(str((args or {}).get("preset", DEFAULT_PRESET)))
         return preset is None or preset.needs_images
     from evalharness.policies.loader import resolve_policy
 
@@ -506,7 +507,7 @@ def prepare(cfg: RunConfig) -> PreparedRun:
         except ServiceError as exc:
             raise EvalHarnessError(str(exc)) from None
         try:
-            _check_policy(policy, cfg)
+            _check_policy(policy, cfg, trials)
             served = policy.identity if service is not None or remote or openpi else None
         finally:
             close_quietly(policy)

@@ -308,3 +308,28 @@ def test_compare_says_when_the_noise_was_not_controlled(tmp_path, cli):
     shown = cli("inspect", str(runs["a"]))
     assert "noise:      not controlled" in shown.stdout
     assert "noise:" not in cli("inspect", str(runs["c"])).stdout
+
+
+def test_plan_without_common_noise_uses_independent_trials_given_the_scene(tmp_path, cli):
+    """`plan --noise not-controlled`: a pilot's discordance is not used (the trials of a pair
+    share only their scene), an explicit --discordance is refused; and --allow-remote without
+    an openpi policy is refused rather than ignored."""
+    import json
+
+    from helpers import write_run
+
+    a, b = tmp_path / "a.mcap", tmp_path / "b.mcap"
+    write_run(a, lambda t: (t.key.trial < 2, "ok"))
+    write_run(b, lambda t: (t.key.trial < 3, "ok"))  # discordant only where trial == 2
+    common = ["plan", "--pilot", str(a), str(b), "--scenes", "6", "--trials-per-scene", "4",
+              "--sims", "200", "--json"]  # fmt: skip
+    seeded = json.loads(cli(*common).stdout)
+    loose = cli(*common, "--noise", "not-controlled")
+    assert loose.returncode == 0 and "noise not controlled" in loose.stderr
+    assert seeded["effect"]["discordance"] == pytest.approx(0.25)
+    assert json.loads(loose.stdout)["effect"]["discordance"] is None
+    refused = cli("plan", "--rates", "0.5,0.6", "--discordance", "0.3", "--noise", "not-controlled")
+    assert refused.returncode == 2 and "--discordance with --noise not-controlled" in refused.stderr
+    far = cli("run", "--policy", "plugin:oracle", *SMOKE, "--allow-remote",
+              "-o", str(tmp_path / "x.mcap"))  # fmt: skip
+    assert far.returncode == 2 and "--allow-remote lets an openpi: policy" in far.stderr

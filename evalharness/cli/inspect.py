@@ -32,8 +32,10 @@ def inspect_cmd(path: Path, as_json: bool, repair: Path | None, check: bool) -> 
     summary of its errors. Every CRC is verified; damaged trials are counted, never guessed."""
     from evalharness.analysis.failures import error_groups, format_error_groups
     from evalharness.analysis.summary import frame_outcomes, summarize
+    from evalharness.compare import noise_control
     from evalharness.errors import EvalHarnessError
     from evalharness.outputs import ensure_dir
+    from evalharness.policies import CONTROLLED
     from evalharness.record.reader import read_run
     from evalharness.record.writer import copy_run
     from evalharness.report.summary import render_summary
@@ -93,7 +95,7 @@ def inspect_cmd(path: Path, as_json: bool, repair: Path | None, check: bool) -> 
         f"suite:      {suite['name']} (adapter {suite['adapter']}, {suite['source']})",
         *(
             ["noise:      not controlled (the policy's server draws its noise, not the trials')"]
-            if (info.get("noise") or pol.get("noise") or "controlled") != "controlled"
+            if noise_control(run) != CONTROLLED
             else []
         ),
         f"overrides:  {json.dumps(suite['overrides']) if suite['overrides'] else '-'}",

@@ -58,6 +58,10 @@ class TrialContext:
         return int(self.action_low.shape[0])
 
 
+CONTROLLED = "controlled"  # the policy draws its noise from ctx.noise (common random numbers)
+NOT_CONTROLLED = "not controlled"  # it draws its own (an openpi server): recorded in run files
+
+
 def state_of(obs: Any) -> Any:
     """The state vector of an observation: ``obs["state"]`` when the suite gives a dict with
     one (Meta-World with ``camera_obs``), else the observation itself."""

@@ -37,9 +37,10 @@ from typing import Any
 import numpy as np
 
 from evalharness.errors import EvalHarnessError
+from evalharness.policies import NOT_CONTROLLED
 
 OPENPI_COMMIT = "15a9616a00943ada6c20a0f158e3adb39df2ccac"
-NOT_CONTROLLED = "not controlled"
+DEFAULT_PRESET = "libero"
 CONNECT_TIMEOUT = 10.0  # s: the TCP and websocket handshake, and the metadata frame
 MAX_FRAME = 64 << 20  # bytes a reply may hold (an action chunk is a few KB)
 
@@ -249,7 +250,7 @@ class OpenPIPolicy:
     def __init__(
         self,
         spec: str,
-        preset: str = "libero",
+        preset: str = DEFAULT_PRESET,
         replan_steps: int | None = None,
         max_steps: int | None = None,
         reply_timeout: float | None = None,

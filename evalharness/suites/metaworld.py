@@ -134,14 +134,11 @@ class MetaWorldTaskEnv:
         if self.render:
             if self._renderer is None:
                 self._renderer = self._make_renderer()
-            import mujoco
-
             for camera in self.cameras:
                 self._renderer.update_scene(self._env.data, camera=camera)
                 flags = self._renderer.scene.flags  # shadows and reflections: 10x the CPU time
-                flags[mujoco.mjtRndFlag.mjRND_SHADOW] = flags[
-                    mujoco.mjtRndFlag.mjRND_REFLECTION
-                ] = 0
+                flags[self._no_shadow] = 0
+                flags[self._no_reflection] = 0
                 obs[f"{camera}_image"] = np.ascontiguousarray(self._renderer.render()[::-1])
         return obs
 
@@ -149,6 +146,8 @@ class MetaWorldTaskEnv:
         import mujoco
 
         size = self.camera_size
+        self._no_shadow = mujoco.mjtRndFlag.mjRND_SHADOW
+        self._no_reflection = mujoco.mjtRndFlag.mjRND_REFLECTION
         self._env.model.vis.quality.offsamples = 0  # no multisampling (a visual setting only)
         try:
             return mujoco.Renderer(self._env.model, size, size)
