@@ -6,6 +6,7 @@ import click
 
 from evalharness.cli import exit_codes
 from evalharness.cli.options import split_ints, split_tasks
+from evalharness.suites.metaworld import CAMERAS
 
 
 @click.command(epilog=exit_codes(0, 2, 130))
@@ -13,7 +14,8 @@ from evalharness.cli.options import split_ints, split_tasks
     "--policy",
     "variant",
     required=True,
-    type=click.Choice(["baseline", "early_fusion", "late_fusion"]),
+    type=click.Choice(["baseline", "early_fusion", "late_fusion", "image_flow"]),
+    help="The reference policy to train (image_flow learns from a camera image).",
 )
 @click.option("--tasks", required=True, metavar="A,B", help="Meta-World tasks to learn.")
 @click.option(
@@ -38,13 +40,42 @@ from evalharness.cli.options import split_ints, split_tasks
     show_default=True,
     help="Expert demonstrations per task.",
 )
-@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True)
+@click.option(
+    "--camera",
+    type=click.Choice(CAMERAS),
+    default="corner",
+    show_default=True,
+    help="image_flow: the Meta-World camera it learns from (the suite must render it).",
+)
+@click.option(
+    "--camera-size",
+    type=click.IntRange(16, 512),
+    default=64,
+    show_default=True,
+    help="image_flow: the camera's side in pixels (as the suite's camera_size).",
+)
+@click.option(
+    "--seed",
+    type=click.IntRange(min=0),
+    default=0,
+    show_default=True,
+    help="Seeds the demonstrations' scenes and noise, the initialisation and the batch order.",
+)
 @click.option("--force", is_flag=True, help="Replace an earlier training in OUT_DIR/<policy>.")
 def train(
-    variant: str, tasks: str, out_dir: str, epochs: str, demos: int, seed: int, force: bool
+    variant: str,
+    tasks: str,
+    out_dir: str,
+    epochs: str,
+    demos: int,
+    camera: str,
+    camera_size: int,
+    seed: int,
+    force: bool,
 ) -> None:
     """Train a reference flow-matching policy on scripted-expert demonstrations (CPU) and save
-    checkpoints at the listed epochs. The same arguments give the same checkpoints."""
+    checkpoints at the listed epochs. The same arguments give the same checkpoints. The
+    --camera options apply to image_flow only."""
     from evalharness.errors import EvalHarnessError
     from evalharness.policies.learned import torch_missing
 
@@ -60,6 +91,8 @@ def train(
         out_dir=out_dir,
         epochs=tuple(split_ints(epochs, "--epochs")),
         demos_per_task=demos,
+        camera=camera,
+        camera_size=camera_size,
         seed=seed,
         force=force,
     )

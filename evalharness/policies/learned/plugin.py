@@ -1,4 +1,5 @@
-"""The `baseline`, `early_fusion` and `late_fusion` policy plugins (load a checkpoint, act).
+"""The `baseline`, `early_fusion`, `late_fusion` and `image_flow` policy plugins (load a
+checkpoint, act).
 
 Checkpoint layout (written by `evalharness-train`): ``<dir>/<variant>/epoch_<N>.pt``, each a
 ``torch.save`` dict with ``config`` (the ModelConfig), ``state_dict``, ``epoch`` and
@@ -8,7 +9,7 @@ Checkpoint layout (written by `evalharness-train`): ``<dir>/<variant>/epoch_<N>.
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -71,7 +72,7 @@ class LearnedPolicy:
             )
         import torch
 
-        from evalharness.policies.learned.model import FlowPolicyNet, ModelConfig
+        from evalharness.policies.learned.model import ModelConfig, build_net
 
         data = load_checkpoint(checkpoint)
         cfg = ModelConfig(**{**data["config"], "tasks": tuple(data["config"]["tasks"])})
@@ -88,7 +89,7 @@ class LearnedPolicy:
                 f"plugin {self.variant!r}: bad device {device!r}: {exc}"
             ) from None
         torch.set_num_threads(1)  # parallelism comes from workers; fixed threads, fixed numerics
-        self.net = FlowPolicyNet(cfg)
+        self.net: Any = build_net(cfg)
         self.net.load_state_dict(data["state_dict"])
         self.net.eval()
         self.net.to(self.device)
@@ -151,16 +152,25 @@ class LearnedPolicy:
                 geometric.append(tokens)
             eps.append(req.ctx.noise.standard_normal((self.cfg.chunk, 4)))
             tasks.append(self.cfg.tasks.index(req.ctx.task))
+        return self._sample_blocks(
+            requests,
+            lambda rows: (
+                self._block(visual[rows], torch.float32),
+                self._block(geometric[rows], torch.float32) if geometric else None,
+                self._block(tasks[rows], torch.long),
+                self._block(eps[rows], torch.float32),
+            ),
+        )
+
+    def _sample_blocks(
+        self, requests: Sequence[ActRequest], inputs: Callable[[slice], tuple[Any, ...]]
+    ) -> list[np.ndarray]:
+        """The network's chunks for `requests`, evaluated on blocks of BLOCK rows (`inputs`
+        builds one block's padded tensors from its rows), clipped to each trial's bounds."""
         out: list[np.ndarray] = []
         for start in range(0, len(requests), BLOCK):
             rows = slice(start, min(start + BLOCK, len(requests)))
-            g = self._block(geometric[rows], torch.float32) if geometric else None
-            sampled = self.net.sample(
-                self._block(visual[rows], torch.float32),
-                g,
-                self._block(tasks[rows], torch.long),
-                self._block(eps[rows], torch.float32),
-            )
+            sampled = self.net.sample(*inputs(rows))
             chunks = sampled[: rows.stop - rows.start].double().cpu().numpy()
             for req, chunk in zip(requests[rows], chunks, strict=True):
                 out.append(np.clip(chunk, req.ctx.action_low, req.ctx.action_high))
@@ -212,3 +222,79 @@ class LateFusion(LearnedPolicy):
     """Geometric tokens fused into the trunk's output before the action head."""
 
     variant = "late_fusion"
+
+
+class ImageFlow(LearnedPolicy):
+    """A small CNN on one camera (the checkpoint's, e.g. ``corner`` at 64 x 64) and the hand's
+    position and gripper opening, with the same flow-matching head: the image path end to end,
+    trained on the scripted experts' demonstrations. It needs a suite that renders that camera
+    (``metaworld-mt10-cameras``); the objects and the goal are only in the image."""
+
+    variant = "image_flow"
+    needs_images = True
+
+    def __init__(self, checkpoint: str | None = None, **kwargs: Any) -> None:
+        super().__init__(checkpoint, **kwargs)
+        if self.geom_noise or self.by_episode is not None:
+            raise EvalHarnessError(
+                "plugin 'image_flow' has no geometric tokens: geom_noise does not apply"
+            )
+        self.image_key = f"{self.cfg.camera}_image"
+        self.image_shape = (self.cfg.image_size, self.cfg.image_size, 3)
+
+    def check_options(self, options: Mapping[str, Any], task: str) -> None:
+        """Refuse a task whose suite options do not render the checkpoint's camera at its size."""
+        if (
+            not options.get("camera_obs", False)
+            or self.cfg.camera not in options.get("cameras", ["corner"])
+            or options.get("camera_size", 128) != self.cfg.image_size
+        ):
+            raise EvalHarnessError(
+                f"plugin 'image_flow' reads the {self.cfg.camera} camera at"
+                f" {self.cfg.image_size} x {self.cfg.image_size}; task {task} does not render it"
+                f" (use a suite with camera_obs = true, {self.cfg.camera} in cameras and"
+                f" camera_size = {self.cfg.image_size}, e.g. metaworld-mt10-cameras)"
+            )
+
+    def check_scenario(self, adapter: str, trials: Any) -> None:
+        """Before any trial (in-process): every trial renders the camera this model reads."""
+        for trial in trials:
+            self.check_options(trial.options, trial.key.task)
+
+    def reset(self, ctx: TrialContext) -> None:
+        super().reset(ctx)
+        self.check_options(ctx.options, ctx.task)
+
+    def act_batch(self, requests: Sequence[ActRequest]) -> list[np.ndarray]:
+        """One action chunk (chunk, 4) per request; each request draws its initial action noise
+        from its own ``ctx.noise``. Blocks of exactly BLOCK rows, as the token models."""
+        import torch
+
+        from evalharness.policies.learned.model import PROPRIO_DIM, image_input
+
+        frames, proprio, eps, tasks = [], [], [], []
+        for req in requests:
+            self.validate(req.ctx.adapter, (req.ctx.task,))
+            image = req.obs.get(self.image_key) if isinstance(req.obs, dict) else None
+            if image is None or np.shape(image) != self.image_shape:
+                self.check_options(req.ctx.options, req.ctx.task)
+                raise EvalHarnessError(
+                    f"plugin 'image_flow' needs {self.image_key} of shape {self.image_shape},"
+                    f" got {None if image is None else np.shape(image)}"
+                )
+            frames.append(np.asarray(image, np.uint8))
+            proprio.append(np.asarray(state_of(req.obs), np.float64)[:PROPRIO_DIM])
+            eps.append(req.ctx.noise.standard_normal((self.cfg.chunk, 4)))
+            tasks.append(self.cfg.tasks.index(req.ctx.task))
+        return self._sample_blocks(
+            requests,
+            lambda rows: (
+                image_input(self._block(frames[rows], torch.uint8)),
+                self._block(proprio[rows], torch.float32),
+                self._block(tasks[rows], torch.long),
+                self._block(eps[rows], torch.float32),
+            ),
+        )
+
+    def end_trial(self, ctx: TrialContext, state: dict[str, Any]) -> dict[str, float]:
+        return {}

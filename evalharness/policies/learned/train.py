@@ -3,13 +3,16 @@
 Demonstrations: Meta-World's scripted experts on training scenes drawn from a training master
 seed (never the evaluation seed), executed with Gaussian action noise for state coverage and
 labelled with the expert's clean actions (DART-style). Samples are (visual tokens, geometric
-tokens, task id, the next H clean actions). Loss: flow matching (model.FlowPolicyNet.loss).
+tokens, task id, the next H clean actions); for the image policy (``image_flow``), (the camera
+frame as the evaluation suite renders it, the hand's position and gripper opening, task id, the
+next H clean actions). Loss: flow matching (model.FlowMatching.flow_loss).
 Everything is seeded: the same arguments give the same checkpoints.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
@@ -38,6 +41,8 @@ class TrainConfig:
     batch_size: int = 256
     lr: float = 1e-3
     model: dict[str, Any] = field(default_factory=dict)  # ModelConfig overrides
+    camera: str = "corner"  # image_flow: the Meta-World camera it learns from ...
+    camera_size: int = 64  # ... at this resolution (metaworld-mt10-cameras renders corner at 64)
     force: bool = False  # replace the checkpoints of an earlier training in out_dir/variant
 
 
@@ -78,12 +83,20 @@ def claim_output(out_dir: str | Path, variant: str, force: bool) -> None:
 
 
 def collect_demos(
-    tasks: Sequence[str], n: int, noise: float, seed: int, horizon: int, chunk: int
+    tasks: Sequence[str],
+    n: int,
+    noise: float,
+    seed: int,
+    horizon: int,
+    chunk: int,
+    camera: tuple[str, int] | None = None,
 ) -> dict[str, np.ndarray]:
     """Expert demonstrations as arrays: visual (N,4,7), geometric (N,4,8), task (N,),
-    actions (N,chunk,4)."""
+    actions (N,chunk,4); with ``camera`` (name, size) instead of the tokens: image (N,S,S,3)
+    uint8 rendered by the suite adapter exactly as in evaluation, and proprio (N,4)."""
     from metaworld.policies import ENV_POLICY_MAP
 
+    from evalharness.policies.learned.model import PROPRIO_DIM
     from evalharness.policies.learned.tokens import geometric_tokens, visual_tokens
     from evalharness.policies.oracle import quiet_metaworld_warnings
     from evalharness.suites.metaworld import MetaWorldTaskEnv
@@ -93,14 +106,20 @@ def collect_demos(
         f'name = "train"\nadapter = "metaworld"\nseed = {seed}\nepisodes = {n}\ntrials = 1\n'
         f"horizon = {horizon}\n" + "".join(f'[[tasks]]\nname = "{t}"\n' for t in tasks)
     )
-    visual, geometric, task_ids, actions = [], [], [], []
+    options: dict[str, Any] = {}
+    if camera is not None:
+        options = {"camera_obs": True, "cameras": [camera[0]], "camera_size": camera[1]}
+    visual, geometric, task_ids, actions, images = [], [], [], [], []
     for trial in parse_scenario(text).trials():
-        env = MetaWorldTaskEnv(trial.key.task, {})
+        env = MetaWorldTaskEnv(trial.key.task, options)
         expert = ENV_POLICY_MAP[trial.key.task]()  # type: ignore[abstract]
         rng = generator(trial.seeds.noise)
         obs = env.reset(trial)
         states, labels = [], []
         for _ in range(horizon):
+            if camera is not None:
+                images.append(obs[f"{camera[0]}_image"])
+                obs = obs["state"]
             clean = np.clip(expert.get_action(obs), -1, 1)
             states.append(obs)
             labels.append(clean)
@@ -112,10 +131,20 @@ def collect_demos(
         labels_arr = np.asarray(labels)
         for t, state in enumerate(states):
             idx = np.minimum(np.arange(t, t + chunk), len(labels_arr) - 1)
-            visual.append(visual_tokens(state))
-            geometric.append(geometric_tokens(state)[0])
+            if camera is None:
+                visual.append(visual_tokens(state))
+                geometric.append(geometric_tokens(state)[0])
+            else:
+                visual.append(np.asarray(state[:PROPRIO_DIM]))
             task_ids.append(tasks.index(trial.key.task))
             actions.append(labels_arr[idx])
+    if camera is not None:
+        return {
+            "image": np.asarray(images, np.uint8),
+            "proprio": np.asarray(visual, np.float32),
+            "task": np.asarray(task_ids, np.int64),
+            "actions": np.asarray(actions, np.float32),
+        }
     return {
         "visual": np.asarray(visual, np.float32),
         "geometric": np.asarray(geometric, np.float32),
@@ -128,7 +157,14 @@ def train(cfg: TrainConfig, log: Callable[[str], None] = print) -> list[Path]:
     """Train one variant and save checkpoints at cfg.epochs; returns their paths."""
     import torch
 
-    from evalharness.policies.learned.model import VARIANTS, FlowPolicyNet, ModelConfig
+    from evalharness.policies.learned.model import (
+        IMAGE_VARIANTS,
+        VARIANTS,
+        ImageFlowNet,
+        ModelConfig,
+        build_net,
+        image_input,
+    )
 
     if cfg.variant not in VARIANTS:
         raise EvalHarnessError(f"unknown policy {cfg.variant!r}; choose from {', '.join(VARIANTS)}")
@@ -137,9 +173,17 @@ def train(cfg: TrainConfig, log: Callable[[str], None] = print) -> list[Path]:
     epochs = sorted(set(cfg.epochs))
     if not epochs or epochs[0] < 1:
         raise EvalHarnessError(f"epochs must be positive integers, got {cfg.epochs}")
+    images = cfg.variant in IMAGE_VARIANTS
+    if images:
+        from evalharness.suites.metaworld import check_option_values
+
+        os.environ.setdefault("MUJOCO_GL", "egl")  # offscreen rendering, before mujoco loads
+        camera = {"camera_obs": True, "cameras": [cfg.camera], "camera_size": cfg.camera_size}
+        check_option_values(camera)
     check_tasks(cfg.tasks)
     claim_output(cfg.out_dir, cfg.variant, cfg.force)
-    model_cfg = ModelConfig(variant=cfg.variant, tasks=tuple(cfg.tasks), **cfg.model)
+    extra: dict[str, Any] = {"camera": cfg.camera, "image_size": cfg.camera_size} if images else {}
+    model_cfg = ModelConfig(variant=cfg.variant, tasks=tuple(cfg.tasks), **extra, **cfg.model)
     start = time.perf_counter()
     data = collect_demos(
         cfg.tasks,
@@ -148,6 +192,7 @@ def train(cfg: TrainConfig, log: Callable[[str], None] = print) -> list[Path]:
         cfg.seed + 1000,
         cfg.demo_horizon,
         model_cfg.chunk,
+        (cfg.camera, cfg.camera_size) if images else None,
     )
     n = len(data["task"])
     log(
@@ -157,7 +202,7 @@ def train(cfg: TrainConfig, log: Callable[[str], None] = print) -> list[Path]:
     torch.set_num_threads(max(1, torch.get_num_threads()))
     with torch.random.fork_rng(devices=[]):  # seeded init without touching the global RNG
         torch.manual_seed(cfg.seed)
-        net = FlowPolicyNet(model_cfg)
+        net = build_net(model_cfg)
     gen = torch.Generator().manual_seed(cfg.seed)
     order_rng = np.random.Generator(np.random.PCG64(cfg.seed))
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=1e-4)
@@ -171,8 +216,12 @@ def train(cfg: TrainConfig, log: Callable[[str], None] = print) -> list[Path]:
             acts = tensors["actions"][idx]
             eps = torch.randn(acts.shape, generator=gen)
             k = torch.rand(len(idx), generator=gen)
-            geo = tensors["geometric"][idx] if cfg.variant != "baseline" else None
-            loss = net.loss(tensors["visual"][idx], geo, tensors["task"][idx], acts, eps, k)
+            if isinstance(net, ImageFlowNet):
+                frames = image_input(tensors["image"][idx])
+                loss = net.loss(frames, tensors["proprio"][idx], tensors["task"][idx], acts, eps, k)
+            else:
+                geo = tensors["geometric"][idx] if cfg.variant != "baseline" else None
+                loss = net.loss(tensors["visual"][idx], geo, tensors["task"][idx], acts, eps, k)
             opt.zero_grad()
             loss.backward()
             opt.step()
