@@ -105,6 +105,8 @@ def check_policy(run: Run, identity: Mapping[str, Any]) -> list[str]:
     """Refuse a policy whose checkpoint content differs from the recorded one; return warnings
     for a changed code identity (the outcome check then says whether it matters)."""
     recorded = run.info["policy"]
+    if str(recorded.get("spec")).startswith("openpi:"):  # the server may have moved
+        return _check_openpi(recorded, identity)
     if recorded.get("checkpoint_digest") != identity.get("checkpoint_digest"):
         raise EvalHarnessError(
             f"the checkpoint differs from the one {run.path} was recorded with"
@@ -124,6 +126,28 @@ def check_policy(run: Run, identity: Mapping[str, Any]) -> list[str]:
             "the policy's code differs from the recorded one (package versions or source"
             " digests): outcomes may not reproduce"
         )
+    return warnings
+
+
+def _check_openpi(recorded: Mapping[str, Any], identity: Mapping[str, Any]) -> list[str]:
+    """An openpi run replays with its recorded client arguments (preset, replan steps, step
+    limits), at any address; a server whose metadata differs is a warning (its checkpoint is
+    the server's business: the outcome check says whether it matters)."""
+    if recorded.get("args") != identity.get("args"):
+        raise EvalHarnessError(
+            f"the openpi client's arguments differ from the recorded ones"
+            f" ({json.dumps(recorded.get('args'))})"
+        )
+    warnings = []
+    if recorded.get("spec") != identity.get("spec"):
+        warnings.append(f"replaying through {identity.get('spec')} (recorded {recorded['spec']})")
+    if recorded.get("server_metadata") != identity.get("server_metadata"):
+        warnings.append(
+            "the openpi server's metadata differs from the recorded one: it may serve another"
+            " policy; outcomes may not reproduce"
+        )
+    if recorded.get("code") != identity.get("code"):
+        warnings.append("the openpi client's preset differs from the recorded one")
     return warnings
 
 
@@ -184,12 +208,14 @@ def replay(
     runtime: Any = None,
     needs_images: bool = True,
     token: str | None = None,
+    policy_args: Mapping[str, Any] | None = None,
 ) -> ReplayResult:
     """Replay `chosen` (recorded trials of `run`, in `plan`: `planned_trials(run)`) with
     `policy` on `suite`, writing `out`. With `runtime` (an installed `evalharness.runtime`
     Runtime: the suite's simulator lives in another interpreter), the trials run in a child of
     that interpreter, `policy` is then the spec of a policy server ("remote:HOST:PORT", its
-    `token`) and the child streams every channel message back to be written here;
+    `token`; "openpi:HOST:PORT" with its `policy_args`) and the child streams every channel
+    message back to be written here;
     `needs_images` (the policy reads cameras) decides, as in `run`, whether the runtime's env
     renders them. `on_trial(record, mismatches, recorded)` after each trial."""
     from evalharness.record.reader import trial_key_string
@@ -237,7 +263,7 @@ def replay(
                     lambda i, record, end: finish(chosen[i], record, end),
                 )
             else:
-                served = (policy, token)
+                served = (policy, token, dict(policy_args or {}))
                 _replay_in_runtime(
                     runtime,
                     run,
@@ -322,7 +348,7 @@ def _replay_in_runtime(
     run: Run,
     trials: Sequence[Trial],
     chosen: Sequence[Mapping[str, Any]],
-    served: tuple[str, str | None],
+    served: tuple[str, str | None, dict[str, Any]],
     channels: Channels,
     cameras: Sequence[str],
     needs_images: bool,
@@ -342,6 +368,7 @@ def _replay_in_runtime(
         "adapter": run.info["suite"]["adapter"],
         "policy": served[0],
         "token": served[1],
+        "args": served[2],
         "cameras": list(cameras),
         "camera_size": channels.size,
         "needs_images": needs_images,
@@ -443,7 +470,7 @@ def runtime_child(fd: int) -> None:
         skip = getattr(suite, "without_cameras", None)
         if not spec["needs_images"] and callable(skip):
             skip()  # as the run's workers did: the policy's observations are the recorded ones
-        policy = build_policy(spec["policy"], None, {}, spec["token"])
+        policy = build_policy(spec["policy"], None, spec.get("args") or {}, spec["token"])
         channels = _Forward(conn, spec["camera_size"])
         replay_trials(
             trials,

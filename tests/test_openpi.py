@@ -200,6 +200,15 @@ def test_the_libero_preset_sends_what_openpis_client_builds(tmp_path, cli):
         )
 
     assert digests(runs[1][1]) == digests(runs[2][1])  # every request, whatever the workers
+    # replay (LIBERO's runtime process reaches the server itself): the same requests again
+    record = tmp_path / "received-replay"
+    record.mkdir()
+    with OpenPIServer("--record", str(record)) as server:
+        again = cli("replay", str(tmp_path / "w1.mcap"), "--all", "--policy", server.spec,
+                    "-o", str(tmp_path / "replay.mcap"))  # fmt: skip
+        assert again.returncode == 0, again.stderr
+        assert "replayed 2 trials: all reproduced" in again.stdout
+    assert digests(received(record)) == digests(runs[1][1])
 
 
 def test_env_seed_7_gives_openpis_scenes_in_any_order():
@@ -333,3 +342,43 @@ def test_plan_without_common_noise_uses_independent_trials_given_the_scene(tmp_p
     far = cli("run", "--policy", "plugin:oracle", *SMOKE, "--allow-remote",
               "-o", str(tmp_path / "x.mcap"))  # fmt: skip
     assert far.returncode == 2 and "--allow-remote lets an openpi: policy" in far.stderr
+
+
+def test_replay_of_an_openpi_run_at_its_address_or_another(tmp_path, cli):
+    """`replay` rebuilds the recorded openpi client (its preset and arguments) and reaches the
+    recorded address, or the one `--policy openpi:...` gives; a deterministic server's trials
+    reproduce step by step. Unreachable, a plugin run, other client arguments: one line each."""
+    from test_new_user import one_line_error
+    from test_replay import channels
+
+    run = tmp_path / "openpi.mcap"
+    with OpenPIServer("--action-dim", "4") as first:
+        proc = cli("run", "--policy", first.spec, "--policy-arg", "preset=raw", "--policy-arg",
+                   "replan_steps=3", "--suite", "smoke", "--episodes", "2", "--trials", "1",
+                   "--quiet", "-o", str(run))  # fmt: skip
+        assert proc.returncode == 0, proc.stderr
+        here = cli("replay", str(run), "--all", "-o", str(tmp_path / "here.mcap"))
+        assert here.returncode == 0, here.stderr
+        assert "replayed 4 trials: all reproduced" in here.stdout
+    gone = cli("replay", str(run), "--all", "-o", str(tmp_path / "gone.mcap"))
+    assert "cannot reach the openpi server" in one_line_error(gone)
+    assert not (tmp_path / "gone.mcap").exists()
+    with OpenPIServer("--action-dim", "4") as moved:
+        there = cli("replay", str(run), "--all", "--policy", moved.spec,
+                    "-o", str(tmp_path / "there.mcap"))  # fmt: skip
+        assert there.returncode == 0, there.stderr
+        assert f"warning: replaying through {moved.spec} (recorded {first.spec})" in there.stderr
+    here_actions, there_actions = (
+        [(m["step"], m["values"]) for _, _, m in channels(tmp_path / f"{n}.mcap")["/replay/action"]]
+        for n in ("here", "there")
+    )
+    assert len(here_actions) == int(read_run(run).trials["steps"].sum()) > 0
+    assert here_actions == there_actions  # the same server policy, another port: every step
+    oracle = tmp_path / "oracle.mcap"
+    assert cli("run", "--policy", "plugin:oracle", *SMOKE, "-o", str(oracle)).returncode == 0
+    wrong = cli("replay", str(oracle), "--all", "--policy", "openpi:127.0.0.1:9",
+                "-o", str(tmp_path / "w.mcap"))  # fmt: skip
+    assert "replays a run of an openpi policy" in one_line_error(wrong)
+    far = cli("replay", str(run), "--all", "--policy", "openpi:10.0.0.7:8000",
+              "-o", str(tmp_path / "far.mcap"))  # fmt: skip
+    assert "--allow-remote" in one_line_error(far)

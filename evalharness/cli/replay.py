@@ -47,9 +47,16 @@ from evalharness.cli import exit_codes
     "--policy",
     "policy_spec",
     default=None,
-    metavar="remote:HOST:PORT",
+    metavar="remote:HOST:PORT|openpi:HOST:PORT",
     help="Replay through a policy server (`evalharness serve`; token from $EVALHARNESS_TOKEN)"
-    " serving the recorded policy and checkpoint; default: build the recorded policy here.",
+    " serving the recorded policy and checkpoint, or, for a run of an openpi policy, where its"
+    " server is now; default: build the recorded policy here (an openpi run: its recorded"
+    " address, with its recorded preset).",
+)
+@click.option(
+    "--allow-remote",
+    is_flag=True,
+    help="Let an openpi client reach a non-loopback server (openpi servers have no token).",
 )
 @click.option(
     "--cameras",
@@ -75,6 +82,7 @@ def replay(
     force: bool,
     checkpoint: str | None,
     policy_spec: str | None,
+    allow_remote: bool,
     cameras: str | None,
     camera_size: int,
 ) -> None:
@@ -143,12 +151,32 @@ def replay(
         click.echo(f"no {'failed ' if failures else ''}trials in {run_file}: nothing to replay")
         return
     recorded = run.info["policy"]
-    if policy_spec is not None:
-        if not policy_spec.startswith("remote:"):
-            raise EvalHarnessError(
-                "--policy takes remote:HOST:PORT (a server of the recorded policy); without it"
-                " the recorded policy is built here"
-            )
+    openpi = str(recorded["spec"]).startswith("openpi:")
+    if policy_spec is not None and policy_spec.startswith("openpi:") and not openpi:
+        raise EvalHarnessError(
+            f"--policy openpi:... replays a run of an openpi policy; {run_file} was recorded"
+            f" with {recorded['spec']}"
+        )
+    if policy_spec is not None and not policy_spec.startswith(("remote:", "openpi:")):
+        raise EvalHarnessError(
+            "--policy takes remote:HOST:PORT (a server of the recorded policy) or, for a run of"
+            " an openpi policy, openpi:HOST:PORT; without it the recorded policy is built here"
+        )
+    if openpi and (policy_spec is None or policy_spec.startswith("openpi:")):
+        from evalharness.policies.openpi import check_host
+        from evalharness.service.local import ServiceError
+
+        if checkpoint is not None:
+            raise EvalHarnessError("an openpi policy's checkpoint is its server's")
+        policy_spec = policy_spec or str(recorded["spec"])
+        check_host(policy_spec, allow_remote)
+        try:  # connected here: an unreachable server is one line before anything is written
+            policy = build_policy(policy_spec, None, recorded.get("args"))
+        except ServiceError as exc:
+            raise EvalHarnessError(str(exc)) from None
+        policy.check_scenario(adapter, list(plan.values()))  # the run's own checks, again
+        identity = dict(policy.identity["served"])
+    elif policy_spec is not None:
         if checkpoint is not None:
             raise EvalHarnessError("--checkpoint is the server's with --policy remote:...")
         policy = build_policy(policy_spec)
@@ -171,8 +199,10 @@ def replay(
             from evalharness.runner import _reads_images
             from evalharness.service.local import TOKEN_ENV, start_local_service
 
-            if policy is not None:
-                served = (str(policy_spec), os.environ.get(TOKEN_ENV))
+            if policy is not None:  # a policy server, or an openpi server the child reaches
+                served = (str(policy_spec), None if openpi else os.environ.get(TOKEN_ENV))
+                close_quietly(policy)  # the child connects on its own
+                policy = None
             else:
                 service = start_local_service(
                     recorded["spec"], ckpt, recorded.get("args") or {}, 16, 0.0
@@ -184,7 +214,9 @@ def replay(
                     identity = dict(client.identity["served"])
                 finally:
                     close_quietly(client)
-            needs_images = policy_spec is not None or _reads_images(recorded["spec"])
+            needs_images = (policy_spec is not None and not openpi) or _reads_images(
+                recorded["spec"], recorded.get("args")
+            )
         elif policy is None:
             policy = build_policy(recorded["spec"], ckpt, recorded.get("args"))
             # after the build, as `run` does: the modules a file plugin imported are its code
@@ -236,6 +268,7 @@ def replay(
             runtime=runtime,
             needs_images=needs_images,
             token=served[1] if served is not None else None,
+            policy_args=dict(recorded.get("args") or {}) if openpi else {},
         )
     finally:
         if policy is not None:
@@ -247,7 +280,13 @@ def replay(
         bad = len({m.key for m in result.mismatches})
         raise ReplayMismatch(
             f"{bad} of {n} replayed trials did not reproduce their recorded outcome"
-            f" (replay file {out} written)",
+            f" (replay file {out} written)"
+            + (
+                "; the openpi server draws its policy's noise itself (noise not controlled),"
+                " so a stochastic server's trials need not reproduce"
+                if openpi
+                else ""
+            ),
             [str(m) for m in result.mismatches],
         )
     channels = "actions, observations, poses, stages" + (", cameras" if camera_names else "")
