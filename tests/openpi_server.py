@@ -5,12 +5,13 @@ an error, GET /healthz) and packages/openpi-client/src/openpi_client/msgpack_num
 array encoding, copied below).
 
     python tests/openpi_server.py [--mode ok|garbage|short|shape|error|silent|text-metadata]
-        [--record DIR] [--horizon H] [--action-dim D]
+        [--record DIR] [--horizon H] [--action-dim D] [--port P] [--die-after N]
 
 Prints its port on the first line of stdout. The policy is deterministic: every action of a
 chunk is ``0.1 * tanh(state[:D])`` with the last component -1 (gripper open), so the same
 observations give the same chunks. With --record, every element received is saved as
-DIR/<connection>-<request>.npz (its arrays, and the prompt as `prompt`).
+DIR/<connection>-<request>.npz (its arrays, and the prompt as `prompt`). With --die-after N
+the process exits when request N + 1 arrives (a server that dies mid-run).
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ import asyncio
 import functools
 import http
 import itertools
+import os
 import sys
 import traceback
 from pathlib import Path
@@ -59,8 +61,11 @@ def main() -> None:
     parser.add_argument("--record", type=Path)
     parser.add_argument("--horizon", type=int, default=10)
     parser.add_argument("--action-dim", type=int, default=7)
+    parser.add_argument("--port", type=int, default=0)
+    parser.add_argument("--die-after", type=int, default=None)  # requests; then the process exits
     args = parser.parse_args()
     connections = itertools.count()
+    answered = itertools.count(1)
 
     def infer(obs: dict) -> dict:
         state = np.asarray(obs.get("observation/state", obs.get("state")), dtype=np.float64)
@@ -96,6 +101,8 @@ def main() -> None:
                     raise RuntimeError("the model failed on purpose")
                 action = infer(obs)
                 action["server_timing"] = {"infer_ms": 0.0}
+                if args.die_after is not None and next(answered) > args.die_after:
+                    os._exit(0)  # the server dies with a request in flight (no close frame)
                 await websocket.send(packer.pack(action))
             except websockets.ConnectionClosed:
                 break
@@ -110,7 +117,7 @@ def main() -> None:
         return None
 
     async def run():
-        async with _server.serve(handler, "127.0.0.1", 0, compression=None, max_size=None,
+        async with _server.serve(handler, "127.0.0.1", args.port, compression=None, max_size=None,
                                  process_request=health) as server:  # fmt: skip
             print(server.sockets[0].getsockname()[1], flush=True)
             await server.serve_forever()

@@ -7,6 +7,7 @@ reference below is written here from openpi's code, not imported from the harnes
 from __future__ import annotations
 
 import math
+import shlex
 import subprocess
 import sys
 from collections import defaultdict
@@ -382,3 +383,28 @@ def test_replay_of_an_openpi_run_at_its_address_or_another(tmp_path, cli):
     far = cli("replay", str(run), "--all", "--policy", "openpi:10.0.0.7:8000",
               "-o", str(tmp_path / "far.mcap"))  # fmt: skip
     assert "--allow-remote" in one_line_error(far)
+
+
+def test_a_server_that_dies_stops_the_run_and_loses_nothing(tmp_path, cli):
+    """The openpi server exits in the middle of the third trial (its 12 requests each: a
+    120-step smoke trial, 10 actions per chunk): the run stops with exit 3 after the breaker's
+    trials, the two finished trials are recorded, none is recorded as the policy's error, and
+    the printed resume command finishes the run against a server that is back."""
+    out = tmp_path / "dies.mcap"
+    args = ["--policy-arg", "preset=raw", "--suite", "smoke", "--episodes", "3", "--trials", "1",
+            "--workers", "1", "--quiet", "-o", str(out)]  # fmt: skip
+    with OpenPIServer("--action-dim", "4", "--die-after", "30") as server:
+        proc = cli("run", "--policy", server.spec, *args)
+    assert proc.returncode == 3, proc.stderr
+    assert "the policy server is gone" in proc.stderr and "cannot reach the openpi server" in (
+        proc.stderr
+    )
+    trials = read_run(out).trials
+    assert len(trials) == 2 and set(trials["status"]) == {"ok"}
+    (resume,) = [line.strip() for line in proc.stderr.splitlines() if "--resume" in line]
+    port = server.spec.rsplit(":", 1)[1]
+    with OpenPIServer("--action-dim", "4", "--port", port):  # the server is back
+        done = cli(*shlex.split(resume)[1:])
+    assert done.returncode == 0, done.stderr
+    trials = read_run(out).trials
+    assert len(trials) == 6 and set(trials["status"]) == {"ok"}
