@@ -55,7 +55,8 @@ class TableResult:
     rate_base, rate_other, diff (other - baseline): Wilson and Tango score intervals for
         "scenes", cluster-robust (CR1) t intervals over scenes for "population".
     mcnemar and clustered (Obuchowski, Durkalski, sign-flip): every test, whatever the
-        inference; cluster_b, cluster_c: the per-scene discordant counts.
+        inference; cluster_b, cluster_c: the per-scene discordant counts; cluster_n: the
+        pairs per scene.
     """
 
     task: str
@@ -76,6 +77,7 @@ class TableResult:
     n_clusters: int = 0
     cluster_b: tuple[int, ...] = field(default=(), repr=False)
     cluster_c: tuple[int, ...] = field(default=(), repr=False)
+    cluster_n: tuple[int, ...] = field(default=(), repr=False)
 
     @property
     def n(self) -> int:
@@ -235,6 +237,7 @@ def _table(
         len(bk),
         tuple(bk.tolist()),
         tuple(ck.tolist()),
+        tuple(nk.tolist()),
     )
 
 

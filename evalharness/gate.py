@@ -11,15 +11,28 @@ Checks, each with its own verdict, reason and JUnit test case:
   sign-flip). ``alternative="one-sided"`` (the default) tests the required direction at level
   alpha; "two-sided" is the paper's rule (two-sided p < alpha and the sign), whose level for one
   direction is alpha / 2.
+* ``margin``: what the pooled interval rules out. No significant regression is not evidence
+  of no regression: 4 pairs cannot show one. With ``require="no-regression"`` (a
+  non-inferiority question) the gate passes only when the one-sided upper confidence bound of
+  the regression (baseline minus candidate; Tango's score interval for "scenes", the
+  cluster-robust t interval for "population") is below the tolerated ``margin`` (points); a
+  significant regression fails; anything else is INCONCLUSIVE, which fails unless
+  ``allow_inconclusive``. With ``require="improvement"`` the gate passes only on a significant
+  improvement; when the improvement's upper bound is below the margin, the candidate is shown
+  not to improve by as much (FAIL), and otherwise the verdict is INCONCLUSIVE (it fails: an
+  improvement must be shown). The bounds are at the level of the test: one-sided alpha, or
+  alpha / 2 with ``alternative="two-sided"``.
 * with ``per_task``, every task; the Holm family is the pooled check plus the tasks.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 from evalharness.compare import QUESTIONS, Comparison, TableResult
-from evalharness.stats.clustered import sign_flip, sign_flip_min_p
+from evalharness.stats.clustered import cluster_robust_difference, sign_flip, sign_flip_min_p
+from evalharness.stats.intervals import tango
 from evalharness.stats.mcnemar import (
     DEFAULT_THRESHOLD,
     mcnemar,
@@ -31,15 +44,19 @@ from evalharness.stats.multiplicity import holm
 
 REQUIREMENTS = ("no-regression", "improvement")
 ALTERNATIVES = ("one-sided", "two-sided")
+DEFAULT_MARGIN = 5.0  # points: the regression a "no-regression" gate tolerates
 
 
 @dataclass(frozen=True)
 class Check:
-    """One check: its name, verdict and the reason in words."""
+    """One check: its name, verdict and the reason in words. An inconclusive check could not
+    decide (the interval neither rules the margin in nor out): it fails the gate unless
+    inconclusive verdicts are allowed, and then it passes as a skipped JUnit case."""
 
     name: str
     passed: bool
     reason: str
+    inconclusive: bool = False
 
 
 @dataclass(frozen=True)
@@ -54,11 +71,23 @@ class GateDecision:
     warnings: tuple[str, ...] = ()
 
     @property
+    def verdict(self) -> str:
+        """FAIL (a check failed), INCONCLUSIVE (the margin check could not decide; it fails
+        the gate unless allowed) or PASS."""
+        if any(not c.passed and not c.inconclusive for c in self.checks):
+            return "FAIL"
+        return "INCONCLUSIVE" if any(c.inconclusive for c in self.checks) else "PASS"
+
+    @property
     def summary(self) -> str:
-        verdict = "PASS" if self.passed else "FAIL"
-        failed = [c for c in self.checks if not c.passed]
-        main = next(c for c in self.checks if c.name == "pooled")
-        return f"{verdict}: " + (failed[0].reason if failed else main.reason)
+        verdict = self.verdict
+        failed = [c for c in self.checks if not c.passed and not c.inconclusive]
+        undecided = [c for c in self.checks if c.inconclusive]
+        by_name = {c.name: c for c in self.checks}
+        main = by_name.get("margin", by_name["pooled"])  # what decided the pass
+        if verdict == "INCONCLUSIVE" and self.passed:
+            verdict += " (allowed by --allow-inconclusive)"
+        return f"{verdict}: " + (failed or undecided or [main])[0].reason
 
 
 def _p(t: TableResult, require: str, alternative: str, threshold: int) -> tuple[float, str]:
@@ -152,6 +181,117 @@ def _check(t: TableResult, require: str, alpha: float, p: float, p_label: str, h
     return Check(name, False, f"improvement not shown at alpha={alpha}: {text}")
 
 
+def upper_bound(t: TableResult, alpha: float, alternative: str, regression: bool) -> float:
+    """The one-sided upper confidence bound, at the gate's level, of the regression (baseline
+    minus candidate) or, with ``regression=False``, of the improvement (candidate minus
+    baseline), as a fraction: Tango's score interval over the pairs ("scenes") or the
+    cluster-robust t interval over scenes ("population"). 1 when there are no pairs."""
+    confidence = 1 - alpha if alternative == "two-sided" else 1 - 2 * alpha
+    if t.n == 0:
+        return 1.0
+    worse, better = (t.cluster_b, t.cluster_c) if regression else (t.cluster_c, t.cluster_b)
+    if t.inference == "population":
+        return cluster_robust_difference(better, worse, t.cluster_n, confidence)[2]
+    b, c = (t.b, t.c) if regression else (t.c, t.b)
+    return tango(t.a, b, c, t.d, confidence).high
+
+
+def pairs_for_margin(
+    t: TableResult, margin: float, alpha: float, alternative: str, regression: bool = True
+) -> int | None:
+    """About how many pairs would bring the upper bound below `margin` (a fraction) if the
+    table kept its proportions (the same rates and discordance): for "scenes" the smallest
+    such n found by scaling the table; for "population" the scenes scaled by the squared ratio
+    of the interval's half-width to the room left. None when the estimate itself is at or
+    beyond the margin (more trials would not help)."""
+    if t.n == 0:
+        return None
+    estimate = (t.b - t.c) / t.n if regression else (t.c - t.b) / t.n
+    if estimate >= margin:
+        return None
+    if t.inference == "population":
+        half = upper_bound(t, alpha, alternative, regression) - estimate
+        scale = (half / (margin - estimate)) ** 2
+        return max(t.n, math.ceil(t.n * scale))
+    confidence = 1 - alpha if alternative == "two-sided" else 1 - 2 * alpha
+    b, c = (t.b, t.c) if regression else (t.c, t.b)
+
+    def bound(n: int) -> float:
+        k = n / t.n
+        bb, cc = round(b * k), round(c * k)
+        aa = round(t.a * k)
+        return tango(aa, bb, cc, max(0, n - aa - bb - cc), confidence).high
+
+    low, high = t.n, t.n
+    while bound(high) >= margin:
+        low, high = high, high * 2
+        if high > 10**8:
+            return None
+    while low < high:  # the smallest n in (low, high] with the bound below the margin
+        mid = (low + high) // 2
+        if bound(mid) < margin:
+            high = mid
+        else:
+            low = mid + 1
+    return high
+
+
+def _margin_check(
+    t: TableResult,
+    pooled: Check,
+    require: str,
+    alpha: float,
+    alternative: str,
+    margin: float,
+    allow_inconclusive: bool,
+) -> Check | None:
+    """The pooled interval against the margin when the pooled test did not decide (see the
+    module doc): for no-regression its own check (non-inferior, or INCONCLUSIVE); for an
+    improvement that was not shown, the pooled check again, as FAIL (ruled out) or
+    INCONCLUSIVE. None when the test decided (a significant regression, or improvement)."""
+    regression = require == "no-regression"
+    if pooled.passed != regression:
+        return None
+    m = margin / 100
+    level = f"{100 * (1 - alpha / 2 if alternative == 'two-sided' else 1 - alpha):g}%"
+    method = "cluster-robust t" if t.inference == "population" else "Tango"
+    bound = upper_bound(t, alpha, alternative, regression)
+    what = "regression" if regression else "improvement"
+    says = f"the {what} is at most {100 * bound:.1f} pts (one-sided {level} bound, {method})"
+    if bound < m:
+        if regression:
+            return Check("margin", True, f"non-inferior within --margin {margin:g} pts: {says}")
+        return Check(
+            "pooled",
+            False,
+            f"{pooled.reason}; an improvement of --margin {margin:g} pts or"
+            f" more is ruled out: {says}",
+        )
+    need = pairs_for_margin(t, m, alpha, alternative, regression)
+    scenes = t.inference == "population"
+    scale = (
+        f"; about {math.ceil(need * t.n_clusters / t.n) if scenes else need}"
+        f" {'scenes' if scenes else 'pairs'} with these rates would make it reachable"
+        if need is not None
+        else ""
+    )
+    if not regression:
+        return Check(
+            "pooled",
+            False,
+            f"{pooled.reason}; an improvement of --margin {margin:g} pts or more is"
+            f" not ruled out: {says}{scale}",
+            inconclusive=True,
+        )
+    text = (
+        f"no significant regression, and none of --margin {margin:g} pts or more"
+        f" ruled out: {says}, {t.n} pairs (b={t.b} c={t.c}){scale}"
+    )
+    if allow_inconclusive:
+        return Check("margin", True, text, inconclusive=True)
+    return Check("margin", False, text + "; --allow-inconclusive passes it", inconclusive=True)
+
+
 def _infrastructure(comparison: Comparison, max_error_rate: float) -> Check:
     pairing = comparison.pairing
     total = len(pairing.frame) + pairing.excluded
@@ -186,6 +326,8 @@ def decide(
     threshold: int = DEFAULT_THRESHOLD,
     alternative: str = "one-sided",
     max_error_rate: float = 0.0,
+    margin: float = DEFAULT_MARGIN,
+    allow_inconclusive: bool = False,
 ) -> GateDecision:
     """Decide (see the module doc). A pooled table whose test could not reject whatever the
     outcome is reported as UNDERPOWERED (a warning); it fails the gate with fail_underpowered,
@@ -195,8 +337,10 @@ def decide(
         raise ValueError(f"require must be one of {REQUIREMENTS}, got {require!r}")
     if alternative not in ALTERNATIVES:
         raise ValueError(f"alternative must be one of {ALTERNATIVES}, got {alternative!r}")
-    if not 0 < alpha < 1:
-        raise ValueError(f"alpha must be in (0, 1), got {alpha}")
+    if not 0 < alpha < 0.5:
+        raise ValueError(f"alpha must be in (0, 0.5), got {alpha}")
+    if not 0 < margin <= 100:
+        raise ValueError(f"margin must be in (0, 100] points, got {margin}")
     pooled = comparison.pooled
     if comparison.sequential is not None:
         return _decide_sequential(comparison, alpha, require, max_error_rate, notes)
@@ -219,6 +363,13 @@ def decide(
     for t, (_, how), adjusted in zip(tables, raw, family, strict=False):
         label = "p_holm" if per_task else "p"
         checks.append(_check(t, require, alpha, adjusted, label, how))
+    decided = _margin_check(
+        pooled, checks[1], require, alpha, alternative, margin, allow_inconclusive
+    )
+    if decided is not None and decided.name == "pooled":
+        checks[1] = decided  # an improvement not shown: ruled out, or inconclusive
+    elif decided is not None:
+        checks.insert(2, decided)
     checks += untested
     warnings = [f"the p values answer {QUESTIONS[pooled.inference]}", *notes]
     if comparison.noise is not None:
@@ -282,12 +433,13 @@ def junit_xml(decision: GateDecision, suite_name: str = "evalharness.gate") -> s
     from xml.sax.saxutils import escape, quoteattr
 
     failures = sum(not c.passed for c in decision.checks)
+    skipped = sum(c.passed and c.inconclusive for c in decision.checks)
     lines = [
         '<?xml version="1.0" encoding="UTF-8"?>',
         f'<testsuites name={quoteattr(suite_name)} tests="{len(decision.checks)}" '
         f'failures="{failures}">',
         f'  <testsuite name={quoteattr(suite_name)} tests="{len(decision.checks)}" '
-        f'failures="{failures}" errors="0">',
+        f'failures="{failures}" errors="0" skipped="{skipped}">',
     ]
     if decision.warnings:
         lines.append("    <properties>")
@@ -297,7 +449,12 @@ def junit_xml(decision: GateDecision, suite_name: str = "evalharness.gate") -> s
         lines.append("    </properties>")
     for c in decision.checks:
         name = quoteattr(f"{decision.require}[{c.name}]")
-        if c.passed:
+        if c.passed and c.inconclusive:  # allowed: neither a pass nor a failure
+            lines.append(
+                f'    <testcase classname="evalharness.gate" name={name}>'
+                f"<skipped message={quoteattr(c.reason)}/></testcase>"
+            )
+        elif c.passed:
             lines.append(
                 f'    <testcase classname="evalharness.gate" name={name}>'
                 f"<system-out>{escape(c.reason)}</system-out></testcase>"

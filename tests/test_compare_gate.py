@@ -117,8 +117,21 @@ def test_gate_exit_codes_junit_and_step_summary(runs, cli, tmp_path):
     root = ET.parse(junit).getroot()
     assert root.find("testsuite").get("failures") == "1"
     assert "evalharness gate: FAILED" in summary.read_text()
-    same = cli("gate", "--baseline", str(runs["base"]), "--candidate", str(runs["same"]))
-    assert same.returncode == 0 and same.stdout.startswith("PASS")
+    # 24 identical pairs: no regression seen, but one of 5 points is not ruled out
+    same = cli("gate", "--baseline", str(runs["base"]), "--candidate", str(runs["same"]),
+               "--junit", str(junit))  # fmt: skip
+    assert same.returncode == 1 and same.stdout.startswith("INCONCLUSIVE: no significant")
+    cases = {c.get("name"): c for c in ET.parse(junit).getroot().iter("testcase")}
+    assert cases["no-regression[margin]"].find("failure") is not None
+    assert cases["no-regression[pooled]"].find("failure") is None
+    allowed = cli("gate", "--baseline", str(runs["base"]), "--candidate", str(runs["same"]),
+                  "--allow-inconclusive", "--junit", str(junit))  # fmt: skip
+    assert allowed.returncode == 0, allowed.stdout
+    assert allowed.stdout.startswith("INCONCLUSIVE (allowed by --allow-inconclusive)")
+    cases = {c.get("name"): c for c in ET.parse(junit).getroot().iter("testcase")}
+    assert cases["no-regression[margin]"].find("skipped") is not None
+    wide = cli("gate", str(runs["base"]), str(runs["same"]), "--margin", "15")
+    assert wide.returncode == 0 and wide.stdout.startswith("PASS: non-inferior within --margin 15")
     improve = cli(
         "gate",
         "--baseline",
@@ -212,5 +225,114 @@ def test_gate_false_positive_rate_under_the_null():
             }
         )
         pairing = Pairing(frame, tuple(f"t{i}" for i in range(tasks)))
-        failures += not decide(compare_pairing(pairing, opts=opts), alpha).passed
+        failures += decide(compare_pairing(pairing, opts=opts), alpha).verdict == "FAIL"
     assert failures / sims <= alpha + 3 * np.sqrt(alpha * (1 - alpha) / sims)
+
+
+def score_upper(b, c, n, z):
+    """The upper limit of Tango's score interval for (b - c) / n, by bisection on the score
+    statistic (Tango 1998: the restricted MLE of the 'only baseline' cell)."""
+
+    def stat(delta):
+        aa = 2 * n
+        bb = -b - c + (2 * n - b + c) * delta
+        cc = -c * delta * (1 - delta)
+        q = (-bb + np.sqrt(max(bb * bb - 4 * aa * cc, 0.0))) / (2 * aa)
+        return (b - c - n * delta) / np.sqrt(n * (2 * q + delta * (1 - delta)))
+
+    lo, hi = (b - c) / n, 1 - 1e-12
+    for _ in range(200):
+        mid = (lo + hi) / 2
+        lo, hi = (mid, hi) if stat(mid) > -z else (lo, mid)
+    return lo
+
+
+def test_the_readmes_margin_table_is_what_the_bound_gives():
+    """Each cell: the smallest n whose one-sided 95% bound with b = c = round(q n / 2) is
+    below the margin, recomputed here from the score equation."""
+    import re
+    from pathlib import Path
+
+    from scipy.stats import norm
+
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    z = norm.ppf(0.95)
+    rows = re.findall(r"^\| (\d) points \| (\d+) \| (\d+) \| (\d+) \|$", readme, re.M)
+    assert len(rows) == 2
+    for margin, *cells in rows:
+        for q, cell in zip((0.0, 0.1, 0.2), cells, strict=True):
+            n = next(
+                n
+                for n in range(2, 5000)
+                if score_upper(round(q * n / 2), round(q * n / 2), n, z) < int(margin) / 100
+            )
+            assert int(cell) == n, (margin, q)
+
+
+def _identical(tmp_path, name, episodes, trials, rate=0.7):
+    text = SCENARIO.replace("episodes = 3", f"episodes = {episodes}").replace(
+        "trials = 4", f"trials = {trials}"
+    )
+    return make(tmp_path / f"{name}.mcap", rate, seed=5, scenario_text=text)
+
+
+def test_identical_runs_of_400_trials_pass_and_a_collapse_fails(tmp_path, cli):
+    """Common random numbers make identical runs the common CI case: 400 identical pairs rule
+    out a regression of 5 points (Tango's one-sided 95% upper bound for b = c = 0 is 1 -
+    n / (n + z^2) ~ 0.7 points), so the gate passes. A candidate that collapses from 100 % to
+    0 % on 4 pairs is not significant (one-sided exact p = 1/16) but far from non-inferior:
+    it must not pass."""
+    from scipy.stats import norm
+
+    base = _identical(tmp_path, "base400", 20, 10)
+    same = _identical(tmp_path, "same400", 20, 10)
+    proc = cli("gate", str(base), str(same))
+    assert proc.returncode == 0, proc.stdout
+    z = norm.ppf(0.95)
+    bound = 100 * z**2 / (400 + z**2)  # Tango's upper limit for b = c = 0 (score equation)
+    assert f"the regression is at most {bound:.1f} pts" in proc.stdout, proc.stdout
+    assert proc.stdout.startswith("PASS: non-inferior within --margin 5 pts")
+    # the collapse: 2 tasks x 2 scenes x 1 trial, all succeed -> all fail
+    ok = _identical(tmp_path, "ok4", 1, 1, rate=1.0)
+    hang = _identical(tmp_path, "hang4", 1, 1, rate=0.0)
+    junit = tmp_path / "gate.xml"
+    collapsed = cli("gate", str(ok), str(hang), "--junit", str(junit))
+    assert collapsed.returncode == 1, collapsed.stdout
+    assert collapsed.stdout.startswith("INCONCLUSIVE"), collapsed.stdout
+    assert "b=2 c=0" in collapsed.stdout
+    root = ET.parse(junit).getroot()
+    assert root.find("testsuite").get("failures") == "1"
+    # the same with the population question: its cluster-robust bound
+    pop = cli("gate", str(base), str(same), "--inference", "population")
+    assert pop.returncode == 0 and "cluster-robust t" in pop.stdout, pop.stdout
+    refused = cli("gate", str(ok), str(hang), "--require", "improvement", "--allow-inconclusive")
+    assert refused.returncode == 2 and "an improvement must be shown" in refused.stderr
+
+
+def test_the_margin_bound_matches_an_independent_tango_and_the_pairs_needed(tmp_path):
+    """The gate's bound is the upper limit of Tango's score interval at 1 - 2 alpha, solved
+    here from the score equation by bisection (not by the harness's code); the pairs it says
+    would make the margin reachable do, and one pair fewer does not."""
+    from scipy.stats import norm
+
+    from evalharness.gate import pairs_for_margin, upper_bound
+
+    rows = [
+        {"task": "t", "episode": e, "success_base": sb, "success_other": so}
+        for e, (sb, so) in enumerate([(1, 1)] * 50 + [(1, 0)] * 9 + [(0, 1)] * 6 + [(0, 0)] * 35)
+    ]
+    frame = pd.DataFrame(rows).astype({"success_base": bool, "success_other": bool})
+    table = compare_pairing(Pairing(frame, ("t",)), opts=TableOptions(clustered=False)).pooled
+    z = norm.ppf(0.95)
+    assert upper_bound(table, 0.05, "one-sided", True) == pytest.approx(
+        score_upper(9, 6, 100, z), abs=1e-9
+    )
+    assert upper_bound(table, 0.05, "one-sided", True) > 0.05
+    need = pairs_for_margin(table, 0.05, 0.05, "one-sided")
+    assert need is not None and need > 100
+
+    def scaled(n):
+        k = n / 100
+        return score_upper(round(9 * k), round(6 * k), n, z)
+
+    assert scaled(need) < 0.05 <= scaled(need - 1)

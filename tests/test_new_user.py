@@ -145,7 +145,9 @@ def test_errors_exclude_that_empties_the_table_or_a_task(tmp_path, cli):
     gate = cli("gate", str(base), str(push_bad), "--errors", "exclude")
     assert gate.returncode == 1 and "task push-v3 is not tested" in gate.stdout
     assert gate.stdout.startswith("FAIL: infrastructure")  # the errors fail their own check
-    tolerant = cli("gate", str(base), str(push_bad), "--max-error-rate", "1")
+    tolerant = cli(
+        "gate", str(base), str(push_bad), "--max-error-rate", "1", "--allow-inconclusive"
+    )  # 12 identical pairs cannot rule out 5 points
     assert tolerant.returncode == 0 and "task push-v3 is not tested" in tolerant.stdout
     junit = tmp_path / "per-task.xml"
     per_task = cli(
@@ -414,7 +416,8 @@ def test_no_subcommand_crashes_on_bad_input(tmp_path, cli):
 
 def test_a_closed_pipe_is_not_read_as_gate_failed(tmp_path):
     a = synthetic(tmp_path / "a.mcap")
-    for args in (["gate", str(a), str(a)], ["suites"], ["compare", str(a), str(a)]):
+    gate = ["gate", str(a), str(a), "--allow-inconclusive"]  # 24 identical pairs
+    for args in (gate, ["suites"], ["compare", str(a), str(a)]):
         proc = subprocess.run([sys.executable, "-m", "evalharness", *args], capture_output=True)
         assert proc.returncode == 0
         reader, writer = os.pipe()
@@ -843,7 +846,8 @@ def test_incomplete_runs_are_reported_everywhere(tmp_path, cli):
     n = len(read_run(cut).trials)
     assert 0 < n < 24
     junit = tmp_path / "g.xml"
-    gate = cli("gate", str(base), str(cut), "--allow-partial", "--junit", str(junit))
+    gate = cli("gate", str(base), str(cut), "--allow-partial", "--allow-inconclusive",
+               "--junit", str(junit))  # fmt: skip
     assert gate.returncode == 0, gate.stderr
     assert f"dropped as unpaired (--allow-partial): {24 - n} of base, 0 of cut" in gate.stdout
     assert "run cut is incomplete: INCOMPLETE FILE" in gate.stdout
@@ -895,16 +899,19 @@ def test_underpowered_gate_says_so_and_can_fail(tmp_path, cli):
         str(junit),
         env={"GITHUB_STEP_SUMMARY": str(summary)},
     )
-    assert proc.returncode == 0  # one-sided p = 0.0625 with b=4, c=0: not significant ...
+    # one-sided p = 0.0625 with b=4, c=0: not significant, and far from non-inferior
+    assert proc.returncode == 1 and proc.stdout.startswith("INCONCLUSIVE: no significant")
     assert "b=4 c=0, p=0.0625, exact, one-sided" in proc.stdout
     assert "WARNING: UNDERPOWERED: pooled has 4 discordant pairs" in proc.stdout  # ... and said
     assert "at least 5 discordant pairs are needed" in proc.stdout
     two = cli("gate", str(base), str(zero), "--alternative", "two-sided")  # the case
     assert "b=4 c=0, p=0.125" in two.stdout and "at least 6 discordant pairs" in two.stdout
     assert "UNDERPOWERED" in junit.read_text() and "UNDERPOWERED" in summary.read_text()
-    assert cli("gate", str(base), str(zero), "--fail-underpowered").returncode == 1
-    assert cli("gate", str(base), str(zero), "--min-discordant", "10").returncode == 1
-    assert cli("gate", str(base), str(zero), "--min-discordant", "4").returncode == 0
+    allowed = [str(base), str(zero), "--allow-inconclusive"]
+    assert cli("gate", *allowed).returncode == 0
+    assert cli("gate", *allowed, "--fail-underpowered").returncode == 1
+    assert cli("gate", *allowed, "--min-discordant", "10").returncode == 1
+    assert cli("gate", *allowed, "--min-discordant", "4").returncode == 0
 
 
 # 19. Numeric options are validated with the option's name.

@@ -192,7 +192,7 @@ def test_gate_level_is_alpha_one_sided_and_half_of_it_two_sided():
         yb = np.where(disc, ~base_wins, True)
         comparison = compare_pairing(_pairing(ya, yb, episodes), opts=TableOptions(clustered=False))
         for alt in fails:
-            fails[alt] += not decide(comparison, 0.05, alternative=alt).passed
+            fails[alt] += decide(comparison, 0.05, alternative=alt).verdict == "FAIL"
     se = mc_se(0.05, reps)
     assert fails["one-sided"] / reps <= 0.05 + 2 * se
     assert fails["one-sided"] / reps > 0.02  # exact test: somewhat conservative, not alpha / 2
@@ -234,7 +234,7 @@ def test_timeouts_are_not_counted_as_a_regression(tmp_path, cli):
     cases = {c.get("name"): c for c in ET.parse(junit).getroot().iter("testcase")}
     assert cases["no-regression[infrastructure]"].find("failure") is not None
     assert cases["no-regression[pooled]"].find("failure") is None
-    tolerant = cli("gate", str(base), str(cand), "--max-error-rate", "0.3")
+    tolerant = cli("gate", str(base), str(cand), "--max-error-rate", "0.3", "--margin", "10")
     assert tolerant.returncode == 0, tolerant.stdout
     counted = cli("gate", str(base), str(cand), "--errors", "fail", "--max-error-rate", "0.3")
     assert counted.returncode == 1 and "significant regression" in counted.stdout
@@ -444,7 +444,7 @@ def test_population_gate_holds_its_level():
         comparison = compare_pairing(
             _pairing(ya, yb, episodes), opts=TableOptions(inference="population")
         )
-        fails += not decide(comparison, 0.05).passed
+        fails += decide(comparison, 0.05).verdict == "FAIL"
     assert 0.02 <= fails / reps <= 0.05 + 3 * mc_se(0.05, reps), fails / reps
 
 

@@ -70,6 +70,22 @@ from evalharness.cli.options import FiniteFloatRange, gate_pairing_options
     help="Fail when the pooled test could not reject at --alpha whatever the outcome.",
 )
 @click.option(
+    "--margin",
+    type=FiniteFloatRange(0, 100, min_open=True),
+    default=5.0,
+    show_default=True,
+    metavar="POINTS",
+    help="The regression tolerated (success-rate points): no-regression passes only when the"
+    " one-sided upper bound of the regression is below it (non-inferiority); with --require"
+    " improvement, an improvement ruled out below it fails.",
+)
+@click.option(
+    "--allow-inconclusive",
+    is_flag=True,
+    help="Pass when the gate can neither show a regression nor rule out one of --margin (too"
+    " few trials); by default INCONCLUSIVE fails. Not with --require improvement.",
+)
+@click.option(
     "--junit",
     type=click.Path(dir_okay=False, path_type=Path),
     default=None,
@@ -93,14 +109,18 @@ def gate(
     per_task: bool,
     min_discordant: int,
     fail_underpowered: bool,
+    margin: float,
+    allow_inconclusive: bool,
     junit: Path | None,
 ) -> int:
     """Pass or fail a CANDIDATE run against a BASELINE run on paired trials: an
     infrastructure check (error/timeout trials), the pooled regression check (one-sided McNemar
-    on these scenes by default; see --inference, --alternative) and, with --per-task, each task
-    (Holm over the pooled check and the tasks). Exit 0 pass, 1 fail, 2 bad input. Warns when
-    runs are incomplete, trials were dropped, or the test could not have rejected. Appends a
-    Markdown summary to $GITHUB_STEP_SUMMARY when it is set."""
+    on these scenes by default; see --inference, --alternative), the margin check (PASS needs
+    the regression's one-sided upper bound below --margin; neither that nor a significant
+    regression is INCONCLUSIVE, which fails unless --allow-inconclusive) and, with --per-task,
+    each task (Holm over the pooled check and the tasks). Exit 0 pass, 1 fail or inconclusive,
+    2 bad input. Warns when runs are incomplete, trials were dropped, or the test could not
+    have rejected. Appends a Markdown summary to $GITHUB_STEP_SUMMARY when it is set."""
     from evalharness.compare import compare_runs, report_warnings
     from evalharness.errors import EvalHarnessError
     from evalharness.gate import decide, junit_xml
@@ -112,6 +132,12 @@ def gate(
     if len(given) != 2 or (runs and (baseline_opt or candidate_opt)):
         raise EvalHarnessError(
             "gate takes two run files: BASELINE CANDIDATE (or --baseline A --candidate B)"
+        )
+    if alpha >= 0.5:
+        raise EvalHarnessError(f"gate --alpha must be below 0.5, got {alpha:g}")
+    if allow_inconclusive and require == "improvement":
+        raise EvalHarnessError(
+            "--allow-inconclusive applies to --require no-regression: an improvement must be shown"
         )
     base, cand = read_runs([given[0], given[1]])
     report = compare_runs(
@@ -128,8 +154,10 @@ def gate(
         threshold,
         alternative,
         max_error_rate,
+        margin,
+        allow_inconclusive,
     )
-    verdict = "passed" if decision.passed else "FAILED"
+    verdict = {"PASS": "passed", "FAIL": "FAILED"}.get(decision.verdict, decision.verdict)
     # Files first: a report that cannot be written is exit 2, never a verdict without it.
     if junit is not None:
         write_text(junit, junit_xml(decision), what="JUnit report")
@@ -141,7 +169,8 @@ def gate(
         write_text(Path(summary_path), text, append=True, what="$GITHUB_STEP_SUMMARY")
     click.echo(decision.summary)
     for check in decision.checks:
-        click.echo(f"  {'ok  ' if check.passed else 'FAIL'} {check.reason}")
+        mark = "INCONCLUSIVE" if check.inconclusive else "ok  " if check.passed else "FAIL"
+        click.echo(f"  {mark} {check.reason}")
     for warning in decision.warnings:
         click.echo(f"WARNING: {warning}")
     return 0 if decision.passed else 1
