@@ -343,7 +343,9 @@ def decide(
         raise ValueError(f"margin must be in (0, 100] points, got {margin}")
     pooled = comparison.pooled
     if comparison.sequential is not None:
-        return _decide_sequential(comparison, alpha, require, max_error_rate, notes)
+        return _decide_sequential(
+            comparison, alpha, require, max_error_rate, notes, allow_inconclusive
+        )
     tables = [pooled]
     untested: list[Check] = []
     if per_task:
@@ -407,9 +409,11 @@ def _decide_sequential(
     require: str,
     max_error_rate: float,
     notes: tuple[str, ...],
+    allow_inconclusive: bool = False,
 ) -> GateDecision:
     """A candidate that stopped sequentially: the gate's verdict is the e-process's decision
-    (at the run's own alpha), never a fixed-n p value."""
+    (at the run's own alpha), never a fixed-n p value. Stopped without evidence either way
+    (the budget, or every planned trial) is INCONCLUSIVE."""
     from evalharness.sequential import describe
 
     seq = comparison.sequential
@@ -417,11 +421,26 @@ def _decide_sequential(
     worse = seq["decision"] == "rejected" and seq["direction"] == "baseline better"
     better = seq["decision"] == "rejected" and seq["direction"] == "candidate better"
     text = describe(seq)
-    if require == "no-regression":
-        check = Check("pooled", not worse, ("significant regression: " if worse else "") + text)
-    else:
-        check = Check("pooled", better, ("" if better else "improvement not shown: ") + text)
-    warnings = [*notes]
+    if worse:
+        check = Check("pooled", False, f"significant regression: {text}")
+    elif better:
+        what = "significant improvement" if require == "improvement" else "no regression"
+        check = Check("pooled", True, f"{what}: {text}")
+    elif require == "improvement":
+        check = Check("pooled", False, f"INCONCLUSIVE: improvement not shown: {text}", True)
+    else:  # no evidence either way: no regression is not shown to be absent
+        check = Check(
+            "pooled",
+            allow_inconclusive,
+            f"no evidence either way: {text}"
+            + ("" if allow_inconclusive else "; --allow-inconclusive passes it"),
+            inconclusive=True,
+        )
+    warnings = [
+        "the verdict is the sequential e-process's decision: two-sided, on the pooled pairs of"
+        " these scenes",
+        *notes,
+    ]
     if seq["alpha"] != alpha:
         warnings.append(f"the sequential test ran at alpha={seq['alpha']}, not --alpha {alpha}")
     checks = (_infrastructure(comparison, max_error_rate), check)

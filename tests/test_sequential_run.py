@@ -119,7 +119,13 @@ def test_real_runs_stop_early_or_run_to_the_budget(tmp_path, cli):
     assert proc.returncode == 0, proc.stderr
     decided = read_run(same).sequential
     assert decided["decision"] == "budget" and decided["trials"] == 30
-    assert cli("gate", str(base), str(same)).returncode == 0
+    undecided = cli("gate", str(base), str(same))  # no evidence either way: not a pass
+    assert undecided.returncode == 1 and undecided.stdout.startswith("INCONCLUSIVE")
+    assert cli("gate", str(base), str(same), "--allow-inconclusive").returncode == 0
+    for option in (["--per-task"], ["--inference", "population"], ["--margin", "2"],
+                   ["--alternative", "two-sided"], ["--min-discordant", "3"]):  # fmt: skip
+        refused = cli("gate", str(base), str(noisy), *option)
+        assert refused.returncode == 2 and f"which {option[0]} cannot change" in refused.stderr
     again = cli("run", "--policy", "plugin:oracle", *common, "--sequential-against", str(base),
                 "--max-trials", "30", "-o", str(same), "--resume")  # fmt: skip
     assert again.returncode == 0 and "0 to run" in again.stderr  # decided: nothing more to run

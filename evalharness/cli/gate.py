@@ -143,6 +143,8 @@ def gate(
     report = compare_runs(
         base, [cand], allow_partial, errors, method, threshold, alpha, labels, inference
     )
+    if report.comparisons[0].sequential is not None:
+        _refuse_for_sequential(click.get_current_context())
     decision = decide(
         report.comparisons[0],
         alpha,
@@ -174,3 +176,38 @@ def gate(
     for warning in decision.warnings:
         click.echo(f"WARNING: {warning}")
     return 0 if decision.passed else 1
+
+
+SEQUENTIAL_IGNORES = {
+    "inference": "--inference",
+    "per_task": "--per-task",
+    "alternative": "--alternative",
+    "fail_underpowered": "--fail-underpowered",
+    "min_discordant": "--min-discordant",
+    "margin": "--margin",
+    "method": "--method",
+}
+
+
+def _refuse_for_sequential(ctx: click.Context) -> None:
+    """A candidate that stopped sequentially is judged by its e-process's decision (the pooled
+    pairs, two-sided, on these scenes, at the run's alpha): refuse an option the gate would
+    otherwise ignore, rather than answer another question than the one asked."""
+    from click.core import ParameterSource
+
+    from evalharness.errors import EvalHarnessError
+
+    given = [
+        flag
+        for name, flag in SEQUENTIAL_IGNORES.items()
+        if ctx.get_parameter_source(name)
+        in (ParameterSource.COMMANDLINE, ParameterSource.ENVIRONMENT)
+    ]
+    if given:
+        them = "it" if len(given) == 1 else "them"
+        raise EvalHarnessError(
+            "the candidate stopped sequentially (--sequential-against): its verdict is the"
+            " e-process's decision on the pooled pairs of these scenes (two-sided, at the run's"
+            f" alpha), which {', '.join(given)} cannot change; drop {them}, or gate a"
+            " fixed-size run"
+        )
