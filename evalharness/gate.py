@@ -163,8 +163,13 @@ def _describe(t: TableResult, p: float, p_label: str, how: str) -> str:
     return (
         f"{t.task}: baseline {100 * t.rate_base.estimate:.1f}% -> candidate "
         f"{100 * t.rate_other.estimate:.1f}% (diff {100 * t.diff.estimate:+.1f} pts, "
-        f"b={t.b} c={t.c}, {p_label}={p:.4g}, {how})"
+        f"b={t.b} c={t.c}, {p_label}{_gate_p(p)}, {how})"
     )
+
+
+def _gate_p(p: float) -> str:
+    """ "=0.0625", or " < 1e-300" for a p that underflowed (it is not 0)."""
+    return " < 1e-300" if p < 1e-300 else f"={p:.4g}"
 
 
 def _check(t: TableResult, require: str, alpha: float, p: float, p_label: str, how: str) -> Check:

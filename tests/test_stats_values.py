@@ -355,3 +355,80 @@ def test_the_sequential_budget_stops_at_exactly_max_trials():
     pairs = [(i % 2 == 0, i % 3 == 0) for i in range(10) if i != 3]
     assert decision["discordant"] == sum(a != b for a, b in pairs)
     assert decision["baseline_wins"] == sum(a and not b for a, b in pairs)
+
+
+def test_the_sign_flips_far_tail_keeps_its_relative_accuracy():
+    """Beyond 16 scenes the p value comes from a convolution whose round-off is ~1e-15; a tail
+    far below that must still be right (the audit's K = 3000: 1.17e-15 against ~1e-53).
+    Checked against scipy's binomial tail and an exact big-integer count of sign patterns."""
+    from fractions import Fraction
+
+    from scipy.stats import binom
+
+    from evalharness.stats.clustered import sign_flip
+
+    b = np.ones(3000, int)
+    c = np.zeros(3000, int)
+    b[:1000], c[:1000] = 0, 1  # D = +1 in 2000 scenes, -1 in 1000: sum 1000
+    got = sign_flip(b, c).p_value
+    assert got == pytest.approx(2 * binom.sf(1999, 3000, 0.5), rel=1e-9, abs=0)
+    assert got < 1e-70
+    # mixed sizes: D = +1 x 150, +2 x 30, -1 x 20 (sum 190), one-sided and two-sided
+    d = [1] * 150 + [2] * 30 + [-1] * 20
+    counts = {0: 1}  # number of sign patterns giving each sum, exactly
+    for v in d:
+        nxt: dict[int, int] = {}
+        for total, ways in counts.items():
+            for s in (total + abs(v), total - abs(v)):
+                nxt[s] = nxt.get(s, 0) + ways
+        counts = nxt
+    observed = sum(d)
+    patterns = 2 ** len(d)
+    two = Fraction(sum(w for s, w in counts.items() if abs(s) >= observed), patterns)
+    one = Fraction(sum(w for s, w in counts.items() if s >= observed), patterns)
+    bb = [max(v, 0) for v in d]
+    cc = [max(-v, 0) for v in d]
+    assert sign_flip(bb, cc).p_value == pytest.approx(float(two), rel=1e-9, abs=0)
+    assert sign_flip(bb, cc, alternative="greater").p_value == pytest.approx(float(one), rel=1e-9, abs=0)
+    assert float(two) < 1e-30
+    # large enough for the FFT: |D| = 1 in 1000 scenes (700 positive), |D| = 2 in 1000 (650
+    # positive); sum 1000. P(S >= 1000) by conditioning on the |D| = 2 binomial (scipy's log
+    # tails), doubled: the distribution is symmetric
+    from scipy.special import logsumexp
+
+    d = [1] * 700 + [-1] * 300 + [2] * 650 + [-2] * 350
+    x2 = np.arange(1001)
+    s2 = 2 * (2 * x2 - 1000)
+    need = np.ceil((2000 - s2) / 2).astype(int)  # X1 >= need
+    log_tail = logsumexp(binom.logpmf(x2, 1000, 0.5) + binom.logsf(need - 1, 1000, 0.5))
+    want = 2 * np.exp(log_tail)
+    bb = [max(v, 0) for v in d]
+    cc = [max(-v, 0) for v in d]
+    assert sign_flip(bb, cc).p_value == pytest.approx(want, rel=1e-6, abs=0)
+    assert want < 1e-40
+
+
+def test_an_underflowed_p_is_printed_as_below_1e_300_not_as_zero():
+    """1600 pairs, all won by the baseline: McNemar's p (Yates' chi-square 1598 on 1 df) is
+    about 1e-348, below a double's range (0.0 in floating point, never 0 in fact); every
+    printed form says < 1e-300."""
+    from evalharness.report.cells import fmt_p
+    from evalharness.report.compare import _row
+
+    rows = [("reach-v3", i // 10, True, False) for i in range(1600)]
+    comparison = compare_pairing(pairing(rows, ("reach-v3",)), opts=TableOptions(clustered=False))
+    assert comparison.pooled.p_value == 0.0  # the underflow this guards against
+    assert fmt_p(comparison.pooled.p_value) == "< 1e-300"
+    decision = decide(comparison, 0.05)
+    assert decision.verdict == "FAIL" and "p < 1e-300" in decision.summary
+    assert "0.00e+00" not in decision.summary
+    cells = _row(comparison.pooled, 0.05, pooled=True)  # the table row compare prints
+    assert "< 1e-300" in cells and "0.00e+00" not in cells
+
+
+def test_cluster_robust_with_one_cluster_or_none_is_as_documented():
+    from evalharness.stats.clustered import cluster_robust
+
+    assert cluster_robust([3], [5]) == (0.6, 0.0, 1.0)  # one scene: no variance to bound it
+    estimate, low, high = cluster_robust([], [])
+    assert math.isnan(estimate) and (low, high) == (0.0, 1.0)

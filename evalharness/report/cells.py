@@ -12,8 +12,12 @@ from evalharness.report.tables import pct
 
 
 def fmt_p(p: float) -> str:
+    """A p value as text: 4 decimals, 3 significant digits below 0.001, and "< 1e-300" for one
+    that underflowed (it is not 0: no finite sample gives p = 0)."""
     if p != p:
         return "-"
+    if p < 1e-300:
+        return "< 1e-300"
     return f"{p:.2e}" if p < 1e-3 else f"{p:.4f}"
 
 

@@ -124,8 +124,10 @@ def footnote(report: CompareReport) -> str:
     a = report.alpha
     common = (
         f" a: both succeed, b: only baseline, c: only other, d: both fail. * = significant at"
-        f" alpha={a} after Holm across tasks (the pooled row: its own p). diff: other -"
-        " baseline."
+        f" alpha={a} after Holm across tasks (the pooled row: its own p). p_holm '-': that"
+        f" task's test cannot reach alpha={a} with its pairs whatever the outcome (its smallest"
+        " possible p is not below alpha), so no adjusted p is shown (the JSON keeps it). diff:"
+        " other - baseline."
     )
     if report.inference == "scenes":
         return (

@@ -6,12 +6,9 @@ from pathlib import Path
 from typing import Any
 
 from evalharness.analysis.correlate import Correlation
+from evalharness.report.cells import fmt_p as _p
 from evalharness.report.studies import _pyplot
 from evalharness.report.tables import render
-
-
-def _p(p: float) -> str:
-    return f"{p:.2e}" if p < 1e-3 else f"{p:.4f}"
 
 
 def correlation_text(result: Correlation) -> str:

@@ -80,7 +80,10 @@ def sign_flip(
     symmetric about 0. The p value is exact: enumeration of all 2^K flips when K <= exact_up_to,
     else the exact distribution of sum eps_k D_k by convolution (the D_k are integers: the
     clusters with |D_k| = v contribute v (2 Binomial(m_v, 1/2) - m_v)), which costs
-    O(sum |D_k| log) whatever K, so a study of 10^5 scenes is as exact as one of 10.
+    O(sum |D_k| log) whatever K; a tail below 1e-9, where the FFT's round-off (~1e-15) would
+    dominate, is recomputed in log space (`_log_flip_tail`), so small p values keep their
+    relative accuracy too (K = 3000 all of one sign: 2^-3000 is below a double's range and
+    reported as the smallest double, 0.5^K's floor).
     exact=False (or non-integer D_k): `resamples` random flips from a generator seeded with
     `seed` (p = (hits + 1)/(R + 1)).
     alternative: "two-sided" (|sum|), "greater" (H1 sum D_k > 0: A better) or "less"."""
@@ -102,6 +105,8 @@ def sign_flip(
     if exact and np.all(dk == np.round(dk)):
         values, pmf = _flip_distribution(np.abs(dk).astype(np.int64))
         tail = float(np.sum(pmf[stat(values.astype(float)) >= observed - 1e-9]))
+        if tail < FAR_TAIL:  # below the convolution's round-off: the tail in log space
+            tail = _log_flip_tail(np.abs(dk).astype(np.int64), observed, sign)
         floor = (1.0 if sign else 2.0) * 0.5 ** np.count_nonzero(dk)  # the most extreme outcome
         return ClusteredResult(observed, min(1.0, max(tail, floor)), "sign-flip", k)
     rng = np.random.Generator(np.random.PCG64(seed))
@@ -129,6 +134,38 @@ def _flip_distribution(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.arange(-half, half + 1), pmf
 
 
+FAR_TAIL = 1e-9  # an FFT convolution's tail below this is round-off (~1e-15 absolute)
+
+
+def _log_flip_tail(a: np.ndarray, observed: float, sign: float) -> float:
+    """The tail probability of `_flip_distribution` at `observed` (the statistic as in
+    `sign_flip`), computed in log space so that a p value of 1e-53 is 1e-53 and not the 1e-15
+    of round-off: each binomial's log pmf from log-gamma, convolved by shifted log-add-exp.
+    Costs (number of clusters) x (sum |D_k|) operations."""
+    from scipy.special import gammaln, logsumexp
+
+    a = a[a != 0]
+    total = int(np.sum(a))
+    logp = np.full(2 * total + 1, -np.inf)  # positions -total .. total
+    logp[0] = 0.0  # start: the empty sum at position -total + (sum of v m_v so far) ...
+    span = 0  # ... its support so far: positions 0 .. 2 span
+    for v, m in zip(*np.unique(a, return_counts=True), strict=True):
+        v, m = int(v), int(m)
+        x = np.arange(m + 1)
+        lk = gammaln(m + 1) - gammaln(x + 1) - gammaln(m - x + 1) - m * math.log(2)
+        new = np.full_like(logp, -np.inf)
+        width = 2 * span + 1
+        for j in range(m + 1):  # X = j of the m signs positive: a shift of 2 v j
+            shift = 2 * v * j
+            new[shift : shift + width] = np.logaddexp(
+                new[shift : shift + width], logp[:width] + lk[j]
+            )
+        logp, span = new, span + v * m
+    values = np.arange(-total, total + 1, dtype=float)
+    stat = np.abs(values) if not sign else sign * values
+    return float(np.exp(logsumexp(logp[stat >= observed - 1e-9])))
+
+
 def sign_flip_min_p(n_clusters: int, alternative: str = "two-sided") -> float:
     """The smallest p the sign-flip test can give with K clusters (all D_k of one sign):
     2 / 2^K two-sided, 1 / 2^K one-sided (the test is exact for every K).
@@ -146,7 +183,8 @@ def cluster_robust(
     K/(K-1) sum (y_k - p n_k)^2 / (sum n_k)^2 and a t interval with K - 1 degrees of freedom,
     clipped to [0, 1]. Trials of one scene are not independent draws from the population;
     Wilson's interval, which treats them so, covers far less than it claims (simulated in the
-    tests). Returns (estimate, low, high); (nan, 0, 1) with fewer than two clusters."""
+    tests). Returns (estimate, low, high): with one cluster (estimate, 0, 1), as there is no
+    between-cluster variance to bound it; with none (nan, 0, 1)."""
     y, n = np.asarray(successes, dtype=float), np.asarray(trials, dtype=float)
     estimate, low, high = _ratio_interval(y, n, confidence)
     return estimate, max(0.0, low), min(1.0, high)

@@ -1,8 +1,10 @@
 """Valid sequential monitoring of a paired comparison (anytime-valid).
 
 Re-running McNemar after every new pair and stopping at p < alpha inflates the false-positive
-rate (about 0.34 over 2,000 looks). Under H0 each discordant pair favours A with probability
-1/2. With k wins of A among n discordant pairs, the Beta(1/2, 1/2)-mixture likelihood ratio
+rate, and more so the more often it looks (an independent audit measured 0.343 over 400
+looks and 0.461 over 2,000; PROTOCOL section 4 quotes 0.34). Under H0 each discordant pair
+favours A with probability 1/2. With k wins of A among n discordant pairs, the Beta(1/2,
+1/2)-mixture likelihood ratio
 
     E_n = B(1/2 + k, 1/2 + n - k) / B(1/2, 1/2) * 2^n
 
