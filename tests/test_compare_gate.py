@@ -344,5 +344,7 @@ def test_a_holm_p_that_cannot_reach_alpha_is_a_dash_the_legend_explains(runs, cl
     rows = [line.split() for line in shown.stdout.splitlines() if line.startswith("reach-v3")]
     assert rows and rows[0][-3] == "-"  # identical runs: b = c = 0, p_holm cannot reach alpha
     assert "p_holm '-': that task's test cannot reach alpha=0.05" in " ".join(shown.stdout.split())
-    data = json.loads(cli("compare", str(runs["base"]), str(runs["same"]), "--format", "json").stdout)
+    data = json.loads(
+        cli("compare", str(runs["base"]), str(runs["same"]), "--format", "json").stdout
+    )
     assert data["comparisons"][0]["tasks"][0]["p_holm"] == 1.0

@@ -17,6 +17,7 @@ from scipy import stats
 
 from evalharness.compare import Pairing, TableOptions, compare_pairing
 from evalharness.gate import decide
+from evalharness.stats.design import Effect, power
 
 # -- references written here -----------------------------------------------------------------
 
@@ -389,7 +390,9 @@ def test_the_sign_flips_far_tail_keeps_its_relative_accuracy():
     bb = [max(v, 0) for v in d]
     cc = [max(-v, 0) for v in d]
     assert sign_flip(bb, cc).p_value == pytest.approx(float(two), rel=1e-9, abs=0)
-    assert sign_flip(bb, cc, alternative="greater").p_value == pytest.approx(float(one), rel=1e-9, abs=0)
+    assert sign_flip(bb, cc, alternative="greater").p_value == pytest.approx(
+        float(one), rel=1e-9, abs=0
+    )
     assert float(two) < 1e-30
     # large enough for the FFT: |D| = 1 in 1000 scenes (700 positive), |D| = 2 in 1000 (650
     # positive); sum 1000. P(S >= 1000) by conditioning on the |D| = 2 binomial (scipy's log
@@ -432,3 +435,64 @@ def test_cluster_robust_with_one_cluster_or_none_is_as_documented():
     assert cluster_robust([3], [5]) == (0.6, 0.0, 1.0)  # one scene: no variance to bound it
     estimate, low, high = cluster_robust([], [])
     assert math.isnan(estimate) and (low, high) == (0.0, 1.0)
+
+
+def _independent_scene_power(rate_a, rate_b, phi, sd, disc, k, t, sims, seed):
+    """The plan's scene model simulated from its description alone (README / module doc):
+    Beta scenes, a shift solved so that E[pB_k] = rate_b (bisection on a sample of our own),
+    a shared uniform with the probability that makes E[P(A != B)] = disc; the pooled McNemar
+    (exact below 25 discordant pairs, Yates above), two-sided. Returns power, mean rates,
+    discordance."""
+    rng = np.random.default_rng(seed)
+    conc = 1 / phi - 1
+    big = rng.beta(rate_a * conc, (1 - rate_a) * conc, 400_000)
+    noise = rng.normal(0, sd, big.size)
+    lo, hi = -1.0, 1.0
+    for _ in range(60):
+        mid = (lo + hi) / 2
+        lo, hi = (mid, hi) if np.clip(big + mid + noise, 0, 1).mean() < rate_b else (lo, mid)
+    shift = (lo + hi) / 2
+    pb_big = np.clip(big + shift + noise, 0, 1)
+    together = np.abs(big - pb_big).mean()
+    apart = (big * (1 - pb_big) + pb_big * (1 - big)).mean()
+    rho = 0.0 if disc is None else (apart - disc) / (apart - together)
+    rejected, wins, disagree = 0, np.zeros(2), 0
+    for _ in range(sims):
+        pa = rng.beta(rate_a * conc, (1 - rate_a) * conc, k)
+        pb = np.clip(pa + shift + rng.normal(0, sd, k), 0, 1)
+        u = rng.random((k, t))
+        v = np.where(rng.random((k, t)) < rho, u, rng.random((k, t)))
+        ya, yb = u < pa[:, None], v < pb[:, None]
+        b, c = int((ya & ~yb).sum()), int((~ya & yb).sum())
+        if b + c < 25:
+            p = stats.binomtest(min(b, c), b + c, 0.5).pvalue if b + c else 1.0
+        else:
+            p = stats.chi2.sf((abs(b - c) - 1) ** 2 / (b + c), 1)
+        rejected += p < 0.05
+        wins += ya.sum(), yb.sum()
+        disagree += b + c
+    n = sims * k * t
+    return rejected / sims, wins / n, disagree / n
+
+
+@pytest.mark.parametrize(
+    "rates, phi, sd, disc, k, t",
+    [((0.85, 0.90), 0.3, 0.1, None, 40, 15), ((0.7, 0.8), 0.2, 0.05, 0.15, 20, 10),
+     ((0.5, 0.6), 0.4, 0.0, 0.2, 30, 4)],
+)  # fmt: skip
+def test_the_plan_simulates_the_gap_and_discordance_it_prints(rates, phi, sd, disc, k, t):
+    """Near 0 and 1 the clip shrank the simulated gap (0.85 -> 0.90: +0.016 instead of
+    +0.05), and the discordance was solved at the mean rates (0.146 simulated for 0.2
+    requested): the simulated means and discordance must be the planned ones, and the power
+    the one an independent simulation of the stated model gives."""
+    effect = Effect(rates[0], rates[1], phi, sd, disc)
+    got = power(effect, k, t, "scenes", sims=2000, seed=4)
+    assert got.simulated_rate_a == pytest.approx(rates[0], abs=0.005)
+    assert got.simulated_rate_b == pytest.approx(rates[1], abs=0.005)
+    if disc is not None:
+        assert got.simulated_discordance == pytest.approx(disc, abs=0.004)
+    want, means, disagree = _independent_scene_power(*rates, phi, sd, disc, k, t, 2000, 11)
+    assert means == pytest.approx(rates, abs=0.005)
+    assert got.simulated_discordance == pytest.approx(disagree, abs=0.004)
+    se = math.hypot(got.mc_se, math.sqrt(want * (1 - want) / 2000))
+    assert abs(got.power - want) < 4 * se, (got.power, want)

@@ -224,13 +224,16 @@ def _design(
     from evalharness.stats.design import power, search
 
     kinds = ["scenes", "population"] if inference == "both" else [inference]
-    out: dict[str, Any] = {"effect": {**effect.__dict__, "rho": effect.rho}, "alpha": alpha}
+    out: dict[str, Any] = {
+        "effect": {**effect.__dict__, "rho": effect.rho, "shift": effect.shift},
+        "alpha": alpha,
+    }
     if estimated:
         out["pilot"] = estimated
     lines = [
         f"rates {effect.rate_a:.3f} -> {effect.rate_b:.3f}, dispersion {effect.dispersion:.3f},"
         f" effect sd {effect.effect_sd:.3f}, discordance"
-        f" {effect.discordance if effect.discordance is not None else 'independent'},"
+        f" {f'{effect.discordance:.3f}' if effect.discordance is not None else 'independent'},"
         f" alpha {alpha}, {sims} simulated studies per design"
     ]
     if budget is not None:
@@ -258,6 +261,7 @@ def _design(
             out[kind] = d.to_json()
             lines.append(
                 f"{kind}: {scenes} scenes x {trials} trials: power {d.power:.3f}"
-                f" (MC se {d.mc_se:.3f})"
+                f" (MC se {d.mc_se:.3f}); simulated rates {d.simulated_rate_a:.3f} ->"
+                f" {d.simulated_rate_b:.3f}, discordance {d.simulated_discordance:.3f}"
             )
     click.echo(json.dumps(out, indent=2) if as_json else "\n".join(lines))

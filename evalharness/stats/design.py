@@ -3,11 +3,17 @@
 The model (what `evalharness plan --scenes` assumes, all of it stated):
 * Scene k has success rates pA_k, pB_k. pA_k ~ Beta with mean pA and intra-class correlation
   `dispersion` (phi: the share of a trial's variance that is between scenes; 0 = identical
-  scenes); pB_k = clip(pA_k + (pB - pA) + e_k), e_k ~ N(0, effect_sd) (the gap varies across
-  scenes by effect_sd).
+  scenes); pB_k = clip(pA_k + shift + e_k), e_k ~ N(0, effect_sd) (the gap varies across
+  scenes by effect_sd). The clip at 0 and 1 would shrink the mean gap near the ends (0.85 ->
+  0.90 with dispersion 0.3 and effect sd 0.1 simulates +0.016 with shift = pB - pA), so the
+  shift is solved for: E[pB_k] = pB, and the printed rates are the simulated ones.
 * Within a scene, a trial's two outcomes share a uniform draw with probability rho (common
-  random numbers make them agree more) and are independent otherwise; rho is set so that the
-  overall discordance P(A != B) equals `discordance` (default: independent trials).
+  random numbers make them agree more) and are independent otherwise. The discordance is
+  linear in rho for given scene rates, P(A != B) = rho |pA_k - pB_k| + (1 - rho) (pA_k (1 -
+  pB_k) + pB_k (1 - pA_k)), so rho is solved over the scene distribution: the simulated
+  discordance is `discordance` (default: independent trials), not the one at the mean rates.
+  Both are solved on a fixed calibration sample of 200,000 scenes (seeded, so a plan is
+  reproducible), to about 0.001.
 * The tests are the harness's own: "scenes" the pooled McNemar (auto rule, two-sided), and
   "population" the cluster sign-flip over scenes (the simulation enumerates the flips up to 16
   scenes and draws random flips above; the harness's own test is exact for every K).
@@ -18,6 +24,7 @@ standard error); `search` tries (scenes, trials per scene) designs within a roll
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
@@ -57,8 +64,14 @@ class Effect:
 
     @property
     def discordance_range(self) -> tuple[float, float]:
-        a, b = self.rate_a, self.rate_b
-        return abs(a - b), a * (1 - b) + b * (1 - a)
+        """The discordance of the scene model from agreeing as much as possible (rho = 1:
+        E |pA_k - pB_k|) to independent trials (rho = 0)."""
+        return _calibration(self.rate_a, self.rate_b, self.dispersion, self.effect_sd)[1:]
+
+    @property
+    def shift(self) -> float:
+        """The shift of pB_k over pA_k that makes E[pB_k] = rate_b despite the clip."""
+        return _calibration(self.rate_a, self.rate_b, self.dispersion, self.effect_sd)[0]
 
     @property
     def rho(self) -> float:
@@ -69,6 +82,41 @@ class Effect:
         return float(np.clip((independent - self.discordance) / (independent - low), 0, 1))
 
 
+CALIBRATION_SCENES = 200_000
+
+
+@functools.lru_cache(maxsize=256)
+def _calibration(
+    rate_a: float, rate_b: float, dispersion: float, effect_sd: float
+) -> tuple[float, float, float]:
+    """(shift, E |pA_k - pB_k|, E[pA_k (1 - pB_k) + pB_k (1 - pA_k)]) of the scene model, on a
+    fixed sample of scenes (quantiles of pA's Beta, seeded normal gaps)."""
+    from scipy.optimize import brentq
+
+    rng = np.random.Generator(np.random.PCG64(20261222))
+    u = (np.arange(CALIBRATION_SCENES) + 0.5) / CALIBRATION_SCENES
+    if dispersion > 0:
+        conc = 1 / dispersion - 1
+        pa = stats.beta.ppf(u, rate_a * conc, (1 - rate_a) * conc)
+        pa = pa[rng.permutation(CALIBRATION_SCENES)]
+    else:
+        pa = np.full(CALIBRATION_SCENES, rate_a)
+    e = rng.normal(0, effect_sd, size=CALIBRATION_SCENES) if effect_sd > 0 else 0.0
+
+    def mean_b(shift: float) -> float:
+        return float(np.mean(np.clip(pa + shift + e, 0, 1)))
+
+    gap = rate_b - rate_a
+    if dispersion == 0 and effect_sd == 0:
+        shift = gap  # nothing is clipped
+    else:
+        shift = float(brentq(lambda x: mean_b(x) - rate_b, -2.0, 2.0, xtol=1e-10))
+    pb = np.clip(pa + shift + e, 0, 1)
+    together = float(np.mean(np.abs(pa - pb)))
+    independent = float(np.mean(pa * (1 - pb) + pb * (1 - pa)))
+    return shift, together, independent
+
+
 @dataclass(frozen=True)
 class DesignPower:
     scenes: int
@@ -77,6 +125,9 @@ class DesignPower:
     power: float
     mc_se: float
     sims: int
+    simulated_rate_a: float = float("nan")  # what the simulated studies had: mean rates ...
+    simulated_rate_b: float = float("nan")
+    simulated_discordance: float = float("nan")  # ... and P(the pair disagrees)
 
     @property
     def rollouts(self) -> int:
@@ -92,24 +143,28 @@ def _scene_rates(effect: Effect, k: int, rng: np.random.Generator) -> tuple[Any,
         pa = rng.beta(effect.rate_a * conc, (1 - effect.rate_a) * conc, size=k)
     else:
         pa = np.full(k, effect.rate_a)
-    gap = effect.rate_b - effect.rate_a + rng.normal(0, effect.effect_sd, size=k)
+    gap = effect.shift + rng.normal(0, effect.effect_sd, size=k)
     return pa, np.clip(pa + gap, 0, 1)
 
 
 def simulate_counts(
     effect: Effect, scenes: int, trials: int, sims: int, rng: np.random.Generator
-) -> tuple[np.ndarray, np.ndarray]:
-    """Per-scene discordant counts b_k (only A succeeds), c_k (only B), shape (sims, scenes)."""
+) -> tuple[np.ndarray, np.ndarray, tuple[int, int]]:
+    """Per-scene discordant counts b_k (only A succeeds), c_k (only B), shape (sims, scenes),
+    and the total successes of A and of B over every simulated trial."""
     b = np.empty((sims, scenes), dtype=np.int64)
     c = np.empty((sims, scenes), dtype=np.int64)
+    wins_a = wins_b = 0
+    rho = effect.rho
     for s in range(sims):
         pa, pb = _scene_rates(effect, scenes, rng)
-        shared = rng.random((scenes, trials)) < effect.rho
+        shared = rng.random((scenes, trials)) < rho
         u = rng.random((scenes, trials))
         v = np.where(shared, u, rng.random((scenes, trials)))
         ya, yb = u < pa[:, None], v < pb[:, None]
         b[s], c[s] = (ya & ~yb).sum(1), (~ya & yb).sum(1)
-    return b, c
+        wins_a, wins_b = wins_a + int(ya.sum()), wins_b + int(yb.sum())
+    return b, c, (wins_a, wins_b)
 
 
 def _mcnemar_p(b: np.ndarray, c: np.ndarray, threshold: int) -> np.ndarray:
@@ -153,7 +208,7 @@ def power(
     if scenes < 1 or trials_per_scene < 1:
         raise ValueError("scenes and trials per scene must be >= 1")
     rng = np.random.Generator(np.random.PCG64([seed, scenes, trials_per_scene]))
-    b, c = simulate_counts(effect, scenes, trials_per_scene, sims, rng)
+    b, c, (wins_a, wins_b) = simulate_counts(effect, scenes, trials_per_scene, sims, rng)
     if inference == "scenes":
         p = _mcnemar_p(b.sum(1), c.sum(1), threshold)
     elif inference == "population":
@@ -161,8 +216,17 @@ def power(
     else:
         raise ValueError(f"inference must be 'scenes' or 'population', got {inference!r}")
     rate = float(np.mean(p < alpha))
+    trials = sims * scenes * trials_per_scene
     return DesignPower(
-        scenes, trials_per_scene, inference, rate, math.sqrt(rate * (1 - rate) / sims), sims
+        scenes,
+        trials_per_scene,
+        inference,
+        rate,
+        math.sqrt(rate * (1 - rate) / sims),
+        sims,
+        wins_a / trials,
+        wins_b / trials,
+        float(b.sum() + c.sum()) / trials,
     )
 
 
