@@ -6,6 +6,7 @@ bugs survived the suite before)."""
 
 from __future__ import annotations
 
+import json
 import math
 import re
 from itertools import product
@@ -496,3 +497,52 @@ def test_the_plan_simulates_the_gap_and_discordance_it_prints(rates, phi, sd, di
     assert got.simulated_discordance == pytest.approx(disagree, abs=0.004)
     se = math.hypot(got.mc_se, math.sqrt(want * (1 - want) / 2000))
     assert abs(got.power - want) < 4 * se, (got.power, want)
+
+
+def test_the_one_sided_plan_is_the_power_of_the_gates_test():
+    """`plan --alternative one-sided`: the exact power of the one-sided test in the planned
+    direction, recomputed here by enumerating (b, c) with scipy's one-sided binomial test
+    (the exact method at every n), and never more pairs than two-sided."""
+    from evalharness.stats.power import exact_power, plan
+
+    p10, p01, n = 0.3, 0.05, 40
+    want = 0.0
+    for b in range(n + 1):
+        for c in range(n + 1 - b):
+            prob = stats.multinomial.pmf([b, c, n - b - c], n, [p10, p01, 1 - p10 - p01])
+            if b + c and stats.binomtest(b, b + c, 0.5, alternative="greater").pvalue < 0.05:
+                want += prob
+    got = exact_power(n, p10, p01, 0.05, "exact", 10**6, "one-sided")
+    assert got == pytest.approx(want, abs=1e-9)
+    one, two = plan(p10, p01, alternative="one-sided"), plan(p10, p01)
+    assert one.pairs < two.pairs and one.alternative == "one-sided"
+    improvement = exact_power(n, p01, p10, 0.05, "exact", 10**6, "one-sided")
+    assert improvement == pytest.approx(got, abs=1e-12)  # the mirror: the test of "less"
+
+
+def test_plan_warns_on_a_thin_pilot_and_plans_conservatively(tmp_path, cli):
+    """The new user's pilot: b = 4, c = 0 gave p01 = 0 and power 1.000. The plan warns, and
+    --conservative plans for the end of the gap's interval nearest 0 (less power)."""
+    from helpers import SCENARIO, write_run
+
+    text = SCENARIO.replace("episodes = 3", "episodes = 5").replace("trials = 4", "trials = 2")
+    a, b = tmp_path / "a.mcap", tmp_path / "b.mcap"
+    write_run(a, lambda t: (True, "ok"), text)
+    write_run(b, lambda t: (not (t.key.task == "reach-v3" and t.key.episode < 4 and t.key.trial == 0), "ok"), text)  # fmt: skip
+    design = ["plan", "--pilot", str(a), str(b), "--scenes", "20", "--trials-per-scene", "10",
+              "--inference", "scenes", "--sims", "400", "--json"]  # fmt: skip
+    plain = cli(*design)
+    assert plain.returncode == 0, plain.stderr
+    assert "warning: the pilot has 4 discordant pairs (b=4 c=0)" in plain.stderr
+    assert "on a boundary" in plain.stderr and "--conservative" in plain.stderr
+    careful = cli(*design, "--conservative")
+    assert careful.returncode == 0, careful.stderr
+    optimistic, cautious = json.loads(plain.stdout), json.loads(careful.stdout)
+    assert cautious["pilot"]["conservative_gap"] < 0  # still a regression, but a smaller one
+    assert abs(cautious["pilot"]["conservative_gap"]) < 0.2  # the estimate: -4 / 20 pairs
+    assert cautious["scenes"]["power"] < optimistic["scenes"]["power"]
+    shown = cli("plan", "--p10", "0.3", "--p01", "0.05")
+    assert "diff (candidate - baseline, as compare) = p01 - p10 = -0.2500" in shown.stdout
+    refused = cli("plan", "--rates", "0.6,0.5", "--scenes", "10", "--trials-per-scene", "5",
+                  "--alternative", "one-sided")  # fmt: skip
+    assert refused.returncode == 2 and "planned for pairs" in refused.stderr

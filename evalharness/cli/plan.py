@@ -95,6 +95,21 @@ def _rates(value: str | None) -> tuple[float, float] | None:
     " trials share only the scene, so their outcomes are independent given it; --discordance"
     " cannot be set then, and a pilot's is not used.",
 )
+@click.option(
+    "--alternative",
+    type=click.Choice(["two-sided", "one-sided"]),
+    default="two-sided",
+    show_default=True,
+    help="Plan for the two-sided test (compare's p) or the one-sided test of the planned"
+    " direction (the gate's default); one-sided is planned for pairs (--p10/--p01, --rates).",
+)
+@click.option(
+    "--conservative",
+    is_flag=True,
+    help="With --pilot: plan for the pilot's least favourable plausible effect (the gap at the"
+    " end of its 95% interval nearest 0, the discordance at its upper bound), not its point"
+    " estimates.",
+)
 @click.option("--json", "as_json", is_flag=True, help="Print the plan as JSON.")
 def plan(
     p10: float | None,
@@ -114,13 +129,16 @@ def plan(
     sims: int,
     seed: int,
     noise: str,
+    alternative: str,
+    conservative: bool,
     as_json: bool,
 ) -> None:
     """Plan a paired comparison.
 
     \b
     Pairs: Connor's (1987) formula and the smallest n whose exact power, for the test you will
-    run, reaches --power, for delta = p10 - p01 (or from --rates and --discordance).
+    run, reaches --power, for the gap p10 - p01 (or from --rates and --discordance); printed as
+    compare prints it, diff = candidate - baseline = p01 - p10.
     Scenes (--scenes/--trials-per-scene, --budget or --pilot): power of the harness's own tests
     (McNemar for these scenes, the cluster sign-flip for the scene population) simulated with
     scene heterogeneity (--dispersion, --effect-sd), and with --budget the cheapest design."""
@@ -129,9 +147,11 @@ def plan(
 
     pair_rates = _rates(rates)
     estimated: dict[str, float] = {}
+    if conservative and pilot is None:
+        raise EvalHarnessError("--conservative plans from a pilot: give --pilot A.mcap B.mcap")
     try:
         if pilot is not None:
-            effect, estimated = _pilot_effect(pilot)
+            effect, estimated = _pilot_effect(pilot, conservative)
         elif pair_rates is not None:
             effect = Effect(pair_rates[0], pair_rates[1], dispersion, effect_sd, discordance)
         else:
@@ -161,18 +181,32 @@ def plan(
             p10, p01 = (psi + delta) / 2, (psi - delta) / 2
         if p10 is None or p01 is None:
             raise EvalHarnessError("plan needs --p10 and --p01, or --rates A,B")
-        _pairs(p10, p01, alpha, power, method, as_json)
+        _pairs(p10, p01, alpha, power, method, as_json, alternative)
         return
     if effect is None:
         raise EvalHarnessError("a design with scenes needs --rates A,B or --pilot A.mcap B.mcap")
+    if alternative == "one-sided":
+        raise EvalHarnessError(
+            "--alternative one-sided is planned for pairs (--p10/--p01 or --rates without"
+            " scenes) so far; a design with scenes simulates the two-sided tests"
+        )
     _design(effect, estimated, scenes, trials_per_scene, budget, inference, alpha, power, sims,
             seed, as_json)  # fmt: skip
 
 
-def _pilot_effect(pilot: tuple[Path, Path]) -> tuple[Any, dict[str, float]]:
+MIN_PILOT_DISCORDANT = 20  # below this a pilot's gap and discordance are rough guesses
+
+
+def _pilot_effect(pilot: tuple[Path, Path], conservative: bool) -> tuple[Any, dict[str, float]]:
+    """The planning inputs from two paired pilot runs; a warning when they rest on few
+    discordant pairs, and with `conservative` the least favourable plausible effect."""
+    from dataclasses import replace
+
+    from evalharness.errors import EvalHarnessError
     from evalharness.pairing import pair_runs
     from evalharness.record.reader import read_run
     from evalharness.stats.design import effect_from_pilot
+    from evalharness.stats.intervals import clopper_pearson, tango
 
     a, b = read_run(pilot[0], records=False), read_run(pilot[1], records=False)
     frame = pair_runs(a, b, allow_partial=True).frame
@@ -182,26 +216,72 @@ def _pilot_effect(pilot: tuple[Path, Path]) -> tuple[Any, dict[str, float]]:
     frame_b = frame.rename(columns={"success_other": "success"})[
         ["key", "task", "episode", "success"]
     ]
-    return effect_from_pilot(frame_a, frame_b)
+    effect, estimated = effect_from_pilot(frame_a, frame_b)
+    sa, so = frame["success_base"].astype(bool), frame["success_other"].astype(bool)
+    nb, nc = int((sa & ~so).sum()), int((~sa & so).sum())
+    n = len(frame)
+    both = int((sa & so).sum())
+    estimated.update(pilot_b=float(nb), pilot_c=float(nc), pilot_pairs=float(n))
+    if nb + nc < MIN_PILOT_DISCORDANT or min(nb, nc) == 0:
+        click.echo(
+            f"warning: the pilot has {nb + nc} discordant pairs (b={nb} c={nc}): its gap and"
+            " discordance are point estimates"
+            + (" on a boundary (one side never won)" if min(nb, nc) == 0 else "")
+            + ", so the power below is optimistic;"
+            + (" this plan is the conservative one" if conservative else " --conservative plans"
+               " for the least favourable plausible effect")
+            + f" (at least {MIN_PILOT_DISCORDANT} discordant pairs make a pilot informative)",
+            err=True,
+        )  # fmt: skip
+    if not conservative:
+        return effect, estimated
+    gap = tango(both, nc, nb, n - both - nb - nc)  # candidate - baseline, 95%
+    if gap.low <= 0 <= gap.high:
+        raise EvalHarnessError(
+            f"--conservative: the pilot's gap {100 * gap.estimate:+.1f} pts has a 95% interval"
+            f" [{100 * gap.low:.1f}, {100 * gap.high:.1f}] that includes 0: no effect can be"
+            " planned from it; plan for the smallest effect that matters with --rates"
+        )
+    small = gap.low if gap.low > 0 else gap.high  # the end nearest 0
+    disc = clopper_pearson(nb + nc, n).high
+    rate_b = float(min(max(effect.rate_a + small, 1e-3), 1 - 1e-3))
+    cautious = replace(effect, rate_b=rate_b, discordance=None)
+    low, high = cautious.discordance_range
+    upper = float(min(max(disc, low), high))
+    cautious = replace(cautious, discordance=upper)
+    estimated.update(conservative_gap=small, conservative_discordance=upper)
+    return cautious, estimated
 
 
-def _pairs(p10: float, p01: float, alpha: float, power: float, method: str, as_json: bool) -> None:
+def _pairs(
+    p10: float,
+    p01: float,
+    alpha: float,
+    power: float,
+    method: str,
+    as_json: bool,
+    alternative: str = "two-sided",
+) -> None:
     from evalharness.errors import EvalHarnessError
     from evalharness.stats.power import plan as make_plan
 
     try:
-        result = make_plan(p10, p01, alpha, power, method)
+        result = make_plan(p10, p01, alpha, power, method, alternative=alternative)
     except ValueError as exc:
         raise EvalHarnessError(str(exc)) from None
     connor = int(-(-result.connor // 1))
     if as_json:
         click.echo(json.dumps({
-            "p10": p10, "p01": p01, "delta": p10 - p01, "psi": p10 + p01, "alpha": alpha,
-            "power": power, "method": method, "connor": result.connor, "connor_pairs": connor,
-            "exact_pairs": result.pairs, "exact_power": result.exact_power,
+            "p10": p10, "p01": p01, "diff": p01 - p10, "delta": p10 - p01, "psi": p10 + p01,
+            "alpha": alpha, "alternative": alternative, "power": power, "method": method,
+            "connor": result.connor, "connor_pairs": connor, "exact_pairs": result.pairs,
+            "exact_power": result.exact_power,
         }, indent=2))  # fmt: skip
         return
-    click.echo(f"delta = {p10 - p01:+.4f}, psi = {p10 + p01:.4f}, alpha = {alpha}, power = {power}")
+    click.echo(
+        f"diff (candidate - baseline, as compare) = p01 - p10 = {p01 - p10:+.4f}, discordance"
+        f" psi = {p10 + p01:.4f}, alpha = {alpha} {alternative}, power = {power}"
+    )
     click.echo(f"Connor (normal approximation): {result.connor:.2f} -> {connor} pairs")
     click.echo(f"exact ({method} McNemar): {result.pairs} pairs (power {result.exact_power:.4f})")
 

@@ -25,11 +25,13 @@ def _check(p10: float, p01: float) -> tuple[float, float]:
     return delta, psi
 
 
-def connor_pairs(p10: float, p01: float, alpha: float = 0.05, power: float = 0.8) -> float:
+def connor_pairs(
+    p10: float, p01: float, alpha: float = 0.05, power: float = 0.8, sides: int = 2
+) -> float:
     """Connor (1987): n = (z_{a/2} sqrt(psi) + z_b sqrt(psi - delta^2))^2 / delta^2 pairs
-    (not rounded; round up for a plan)."""
+    (not rounded; round up for a plan); z_a for a one-sided test with sides=1."""
     delta, psi = _check(p10, p01)
-    z_a = NormalDist().inv_cdf(1 - alpha / 2)
+    z_a = NormalDist().inv_cdf(1 - alpha / sides)
     z_b = NormalDist().inv_cdf(power)
     return (z_a * math.sqrt(psi) + z_b * math.sqrt(psi - delta**2)) ** 2 / delta**2
 
@@ -64,6 +66,24 @@ def _p_values(d: int, method: str, threshold: int) -> np.ndarray:
     return stats.chi2.sf(x2, 1)
 
 
+def _one_sided_p_values(d: int, method: str, threshold: int) -> np.ndarray:
+    """One-sided McNemar p values (H1 b > c: `mcnemar.mcnemar_one_sided` "greater") for every
+    b in 0..d with b + c = d (vectorised; the same methods and auto rule)."""
+    b = np.arange(d + 1)
+    c = d - b
+    if d == 0:
+        return np.ones(1)
+    used = method
+    if method == "auto":
+        used = "exact" if d < threshold else "yates"
+    if used == "exact":
+        return np.minimum(1.0, _tail(c, d))  # P(X >= b) = P(X <= c) by symmetry
+    if used == "midp":
+        return np.minimum(1.0, _tail(c - 1, d) + 0.5 * stats.binom.pmf(c, d, 0.5))
+    z = (b - c - (1 if used == "yates" else 0)) / math.sqrt(d)
+    return np.minimum(1.0, stats.norm.sf(z))
+
+
 def exact_power(
     n: int,
     p10: float,
@@ -71,11 +91,16 @@ def exact_power(
     alpha: float = 0.05,
     method: str = "auto",
     threshold: int = DEFAULT_THRESHOLD,
+    alternative: str = "two-sided",
 ) -> float:
-    """Power of the two-sided McNemar test (the method's own rejection region) with n pairs,
-    by enumeration: D ~ Bin(n, psi) discordant pairs, b | D ~ Bin(D, p10 / psi)."""
+    """Power of the McNemar test (the method's own rejection region) with n pairs, by
+    enumeration: D ~ Bin(n, psi) discordant pairs, b | D ~ Bin(D, p10 / psi). "two-sided":
+    either direction rejects; "one-sided": the test of the planned direction (the gate's
+    default: p10 > p01 plans a regression, "greater"; p10 < p01 an improvement)."""
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}")
+    if alternative not in ("two-sided", "one-sided"):
+        raise ValueError(f"alternative must be 'two-sided' or 'one-sided', got {alternative!r}")
     _, psi = _check(p10, p01)
     share = p10 / psi
     p_d = stats.binom.pmf(np.arange(n + 1), n, psi)
@@ -83,7 +108,11 @@ def exact_power(
     for d in range(n + 1):
         if p_d[d] < 1e-15:
             continue
-        reject = _p_values(d, method, threshold) < alpha
+        if alternative == "two-sided":
+            reject = _p_values(d, method, threshold) < alpha
+        else:
+            one = _one_sided_p_values(d, method, threshold)  # H1 b > c
+            reject = (one if p10 >= p01 else one[::-1]) < alpha  # b <-> c for "less"
         total += p_d[d] * float(np.sum(stats.binom.pmf(np.arange(d + 1), d, share)[reject]))
     return total
 
@@ -100,6 +129,7 @@ class Plan:
     pairs: int  # smallest n >= 1 whose exact power reaches `power`
     exact_power: float  # exact power at `pairs`
     method: str
+    alternative: str = "two-sided"
 
 
 def plan(
@@ -110,15 +140,16 @@ def plan(
     method: str = "auto",
     threshold: int = DEFAULT_THRESHOLD,
     max_pairs: int = 20_000,
+    alternative: str = "two-sided",
 ) -> Plan:
     """Pairs needed: Connor's formula, then the smallest n whose exact power (of `method`)
     reaches the target, searched upward from 0.8 x Connor's n (exact power is not monotone in
     n for discrete tests, so this is the first n in that search that reaches it)."""
-    n0 = connor_pairs(p10, p01, alpha, power)
+    n0 = connor_pairs(p10, p01, alpha, power, 1 if alternative == "one-sided" else 2)
     n = max(1, int(0.8 * n0))
     while n <= max_pairs:
-        pw = exact_power(n, p10, p01, alpha, method, threshold)
+        pw = exact_power(n, p10, p01, alpha, method, threshold, alternative)
         if pw >= power:
-            return Plan(p10, p01, alpha, power, n0, n, pw, method)
+            return Plan(p10, p01, alpha, power, n0, n, pw, method, alternative)
         n += 1
     raise ValueError(f"no n <= {max_pairs} reaches power {power}")
