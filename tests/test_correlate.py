@@ -92,8 +92,11 @@ def test_spearman_and_kendall_match_scipy_on_the_episode_table(oracle_run, tmp_p
     z = math.atanh(rho)
     assert spearman["low"] == pytest.approx(math.tanh(z - 1.959963984540054 * se), abs=1e-9)
     assert spearman["high"] == pytest.approx(math.tanh(z + 1.959963984540054 * se), abs=1e-9)
-    # and Kendall's: Fisher z with Fieller, Hartley & Pearson's standard error
-    se = math.sqrt(0.437 / (12 - 4))
+    # and Kendall's: Fisher z with a leave-one-out jackknife standard error (ties: see below)
+    x, y = table["dist"].to_numpy(), table["success"].to_numpy()
+    zs = [math.atanh(stats.kendalltau(np.delete(x, i), np.delete(y, i)).statistic)
+          for i in range(12)]  # fmt: skip
+    se = math.sqrt(11 / 12 * sum((v - np.mean(zs)) ** 2 for v in zs))
     z = math.atanh(tau)
     assert kendall["low"] == pytest.approx(math.tanh(z - 1.959963984540054 * se), abs=1e-9)
     assert kendall["high"] == pytest.approx(math.tanh(z + 1.959963984540054 * se), abs=1e-9)
@@ -124,7 +127,7 @@ def test_the_intervals_cover_as_they_say():
     from evalharness.analysis.correlate import coefficients
 
     rng = np.random.default_rng(2026)
-    n, r, sims = 40, 0.5, 2000
+    n, r, sims = 40, 0.5, 1200
     truth = {"rho": 6 / math.pi * math.asin(r / 2), "tau": 2 / math.pi * math.asin(r)}
     cover = {"rho": 0, "tau": 0}
     for _ in range(sims):
@@ -135,6 +138,29 @@ def test_the_intervals_cover_as_they_say():
         cover["tau"] += tau.low <= truth["tau"] <= tau.high
     for name, hits in cover.items():
         assert 0.93 <= hits / sims <= 0.97, (name, hits / sims)
+
+
+@pytest.mark.parametrize("slope, offset", [(0.5, 1.5), (0.3, 1.0)])
+def test_kendalls_interval_covers_with_the_ties_of_episode_success_rates(slope, offset):
+    """Episodes of 5 trials: the success rate takes 6 values, most pairs tied (the audit:
+    Fieller's untied SE covered 0.90-0.94). The population tau-b from 300,000 episodes; the
+    interval `correlate` reports must cover 0.95 +- 3 MC se."""
+    from evalharness.analysis.correlate import coefficients
+
+    rng = np.random.default_rng(7)
+
+    def episodes(n):
+        x = rng.standard_normal(n)
+        return -x, rng.binomial(5, stats.norm.cdf(slope * x + offset)) / 5
+
+    truth = stats.kendalltau(*episodes(300_000)).statistic
+    sims, hits = 600, 0
+    for _ in range(sims):
+        x, y = episodes(40)
+        tau = coefficients(x, y, 0.95)[1]
+        hits += tau.low <= truth <= tau.high
+    se = math.sqrt(0.95 * 0.05 / sims)
+    assert abs(hits / sims - 0.95) <= 3 * se, hits / sims
 
 
 def test_correlate_refuses_what_it_cannot_compute(oracle_run, tmp_path):

@@ -8,9 +8,10 @@ different run files are different units (each run may be another policy or setti
 Spearman's rho and Kendall's tau-b with their two-sided p values (scipy: the t approximation
 for rho, the exact or normal null of tau-b as scipy chooses), and 95 % (or `confidence`)
 intervals by the Fisher z transform with the standard errors of Bonett & Wright (2000):
-sqrt((1 + rho^2 / 2) / (n - 3)) for Spearman and sqrt(0.437 / (n - 4)) for Kendall (Fieller,
-Hartley & Pearson 1957). Trials without the metric (an error, or a policy that does not report
-it) are left out and counted.
+sqrt((1 + rho^2 / 2) / (n - 3)) for Spearman, and for Kendall a leave-one-out jackknife of
+the Fisher z of tau-b (Fieller, Hartley & Pearson's sqrt(0.437 / (n - 4)) assumes no ties, and
+the success rates of episodes of a few trials are heavily tied). Trials without the metric (an
+error, or a policy that does not report it) are left out and counted.
 """
 
 from __future__ import annotations
@@ -109,6 +110,30 @@ def correlate(
     return Correlation(metric, by, table, coefficients(x, y, confidence), left_out, confidence)
 
 
+def _jackknife_kendall(
+    x: np.ndarray, y: np.ndarray, tau: float, confidence: float
+) -> tuple[float, float]:
+    """Kendall's tau-b interval: the Fisher z of tau-b with a leave-one-out jackknife standard
+    error. Fieller's sqrt(0.437 / (n - 4)) assumes no ties; the success rates of episodes of a
+    few trials are heavily tied (64-89 % of the pairs with 5 trials an episode) and it then
+    covered 0.90-0.94 at 0.95; the jackknife adapts to the ties (0.945-0.957 measured in the
+    tests' settings)."""
+    from scipy import stats
+
+    n = len(x)
+    keep = ~np.eye(n, dtype=bool)
+    zs = np.array(
+        [math.atanh(_inside(float(stats.kendalltau(x[m], y[m]).statistic))) for m in keep]
+    )
+    se = math.sqrt((n - 1) / n * float(np.sum((zs - zs.mean()) ** 2)))
+    return _fisher_interval(tau, se, confidence)
+
+
+def _inside(r: float) -> float:
+    """r kept off +-1 (and nan, a leave-one-out sample without a tie-free pair, as 0)."""
+    return 0.0 if r != r else max(-1 + 1e-12, min(1 - 1e-12, r))
+
+
 def coefficients(
     x: np.ndarray, y: np.ndarray, confidence: float = 0.95
 ) -> tuple[Coefficient, Coefficient]:
@@ -120,7 +145,6 @@ def coefficients(
     rho, p_rho = stats.spearmanr(x, y)
     tau, p_tau = stats.kendalltau(x, y)
     se_rho = math.sqrt((1 + rho**2 / 2) / (n - 3))
-    se_tau = math.sqrt(0.437 / (n - 4))
     return (
         Coefficient(
             "spearman",
@@ -133,7 +157,7 @@ def coefficients(
             "kendall",
             float(tau),
             float(p_tau),
-            *_fisher_interval(float(tau), se_tau, confidence),
-            "Fisher z, Fieller SE sqrt(0.437/(n - 4))",
+            *_jackknife_kendall(x, y, float(tau), confidence),
+            "Fisher z, jackknife SE",
         ),
     )
