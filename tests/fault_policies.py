@@ -13,6 +13,8 @@ from evalharness.policies.oracle import OraclePolicy
 
 
 class _Faulty(OraclePolicy):
+    takes_checkpoint = True  # studies pass checkpoint files it does not read
+
     def __init__(self, checkpoint=None, task="reach-v3", episode=0, trial=1, noise_std=0.5):
         super().__init__(checkpoint, noise_std=noise_std)
         self.target = (task, episode, trial)
@@ -52,6 +54,8 @@ class Raise(_Faulty):
 class Slow(OraclePolicy):
     """The oracle, slowed down so that a test can interrupt a run part-way."""
 
+    takes_checkpoint = True  # studies pass checkpoint files it does not read
+
     def __init__(self, checkpoint=None, delay=0.01, noise_std=0.5):
         super().__init__(checkpoint, noise_std=noise_std)
         self.delay = delay
@@ -76,6 +80,8 @@ class Flaky(_Faulty):
 class Counting(OraclePolicy):
     """The oracle, appending a line to the file named by $EVALHARNESS_TEST_COUNT each time it
     is constructed (in whichever process builds it)."""
+
+    takes_checkpoint = True  # studies pass checkpoint files it does not read
 
     def __init__(self, checkpoint=None, noise_std=0.5):
         super().__init__(checkpoint, noise_std=noise_std)

@@ -42,6 +42,8 @@ class DigestOracle(OraclePolicy):
 
 
 class ScaledOracle(OraclePolicy):
+    takes_checkpoint = True  # the action scale is its checkpoint's content
+
     def __init__(self, checkpoint=None, noise_std=0.0):
         super().__init__(checkpoint, noise_std=noise_std)
         self.scale = float(Path(checkpoint).read_text()) if checkpoint else 1.0

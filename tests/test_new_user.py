@@ -1115,3 +1115,20 @@ def test_an_option_that_would_do_nothing_is_refused_not_ignored(tmp_path, cli):
         proc = cli(*args)
         assert proc.returncode == 2 and message in proc.stderr, (args, proc.stderr)
     assert not out.exists() and not (tmp_path / "v").exists()
+
+
+# Round 3, 9. A policy that takes no checkpoint refuses one (a sweep would compare copies).
+def test_a_policy_without_checkpoints_refuses_one(tmp_path, cli):
+    ckpt = tmp_path / "c_1.txt"
+    ckpt.write_text("x")
+    (tmp_path / "c_2.txt").write_text("y")
+    for policy in ("plugin:oracle", "plugin:random"):
+        out = tmp_path / f"{policy[7:]}.mcap"
+        proc = cli("run", "--policy", policy, "--checkpoint", str(ckpt), *SMOKE, "-o", str(out))
+        assert f"plugin '{policy[7:]}' takes no checkpoint" in one_line_error(proc)
+        assert not out.exists()
+    sweep = cli("sweep", "--policy", "plugin:oracle", *SMOKE, "--checkpoints",
+                str(tmp_path / "c_{epoch}.txt"), "--epochs", "1,2",
+                "--out-dir", str(tmp_path / "sweep"))  # fmt: skip
+    assert "takes no checkpoint" in one_line_error(sweep)
+    assert not list((tmp_path / "sweep").glob("*.mcap"))

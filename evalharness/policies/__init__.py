@@ -62,6 +62,18 @@ CONTROLLED = "controlled"  # the policy draws its noise from ctx.noise (common r
 NOT_CONTROLLED = "not controlled"  # it draws its own (an openpi server): recorded in run files
 
 
+def refuse_checkpoint(name: str, checkpoint: str | None) -> None:
+    """A policy that reads no checkpoint refuses one: ignored silently, a `sweep` over two
+    checkpoint files would report two identical "epochs" as if they were two models."""
+    if checkpoint is not None:
+        from evalharness.errors import EvalHarnessError
+
+        raise EvalHarnessError(
+            f"{name} takes no checkpoint (it would ignore {checkpoint}); drop --checkpoint,"
+            " or evaluate a policy that loads one"
+        )
+
+
 def state_of(obs: Any) -> Any:
     """The state vector of an observation: ``obs["state"]`` when the suite gives a dict with
     one (Meta-World with ``camera_obs``), else the observation itself."""

@@ -19,7 +19,13 @@ from typing import Any
 import numpy as np
 
 from evalharness.errors import EvalHarnessError
-from evalharness.policies import ActRequest, TrialContext, batched_unless_overridden, state_of
+from evalharness.policies import (
+    ActRequest,
+    TrialContext,
+    batched_unless_overridden,
+    refuse_checkpoint,
+    state_of,
+)
 
 
 def _metaworld_expert(task: str) -> Any:
@@ -64,8 +70,11 @@ class OraclePolicy:
     """Scripted expert + Gaussian action noise from ``ctx.noise``."""
 
     needs_images = False  # it reads the simulator's state: suites may skip rendering
+    takes_checkpoint = False  # a subclass that reads one says True
 
     def __init__(self, checkpoint: str | None = None, noise_std: float = 0.0) -> None:
+        if not type(self).takes_checkpoint:
+            refuse_checkpoint("plugin 'oracle'", checkpoint)
         if not isinstance(noise_std, int | float) or noise_std < 0:
             raise EvalHarnessError(f"oracle: noise_std must be a number >= 0, got {noise_std!r}")
         self.noise_std = float(noise_std)

@@ -7,13 +7,19 @@ from typing import Any
 
 import numpy as np
 
-from evalharness.policies import ActRequest, TrialContext, batched_unless_overridden
+from evalharness.policies import (
+    ActRequest,
+    TrialContext,
+    batched_unless_overridden,
+    refuse_checkpoint,
+)
 
 
 class RandomPolicy:
     """Uniform actions in the action bounds, drawn from ``ctx.noise`` (so seeded per trial)."""
 
     def __init__(self, checkpoint: str | None = None) -> None:
+        refuse_checkpoint("plugin 'random'", checkpoint)
         self._ctx: TrialContext | None = None
 
     def reset(self, ctx: TrialContext) -> None:
