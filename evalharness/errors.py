@@ -32,6 +32,15 @@ class RunFailed(EvalHarnessError):
         self.details = tuple(details)
 
 
+class BadLines(EvalHarnessError):
+    """Bad input found at several places of one file (exit code 2): the message says how many
+    and that nothing was written; `details` are the places, one line each."""
+
+    def __init__(self, message: str, details: Iterable[str] = ()) -> None:
+        super().__init__(message)
+        self.details = tuple(details)
+
+
 class RunInterrupted(Exception):
     """Ctrl-C or SIGTERM: the run file was closed validly with `recorded` of `planned` trials."""
 

@@ -428,3 +428,25 @@ def test_quit_saves_and_prints_the_resume_command(tmp_path):
         json.loads(line)["event"] for line in (out / "session.jsonl").read_text().splitlines()
     ]
     assert events[-1] == "stop"
+
+
+def test_import_reports_every_bad_line_in_one_pass(tmp_path):
+    """An operator's CSV with three mistakes: every one is named with its line, then nothing
+    is written (the README: it checks every line before writing anything)."""
+    outcomes = tmp_path / "g1.csv"
+    g1_csv(outcomes)
+    rows = outcomes.read_text().splitlines()
+    rows[1] = rows[1].replace(",1,ok,", ",maybe,ok,", 1)
+    rows[3] = rows[3].replace("gr00t", "gr000t", 1)
+    rows[6] = rows[6].replace(",ok,", ",oops,", 1)
+    outcomes.write_text("\n".join(rows) + "\n")
+    out = tmp_path / "g1"
+    proc = run_cli("record", "import", str(outcomes), "--suite", str(G1), "--out-dir", str(out))
+    assert proc.returncode == 2, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert [line.split(": ", 1)[0].rsplit(":", 1)[1] for line in lines[:3]] == ["2", "4", "7"]
+    assert "success must be" in lines[0] and "unknown policy 'gr000t'" in lines[1]
+    assert "status must be ok or invalid" in lines[2]
+    assert lines[3] == f"error: {outcomes}: 3 bad lines (listed above); nothing was written"
+    assert len(lines) == 4 and "Traceback" not in proc.stderr
+    assert not out.exists()

@@ -14,7 +14,7 @@ from typing import Any
 import click
 
 from evalharness.cli import exit_codes
-from evalharness.errors import EvalHarnessError
+from evalharness.errors import BadLines, EvalHarnessError
 
 CSV_COLUMNS = ("policy", "task", "episode", "trial", "stages", "success", "status", "note")
 
@@ -365,59 +365,57 @@ def read_outcomes(path: Path, scenario: Any, policies: tuple[str, ...]) -> list[
         )
     seen: dict[tuple[str, str], int] = {}
     out = []
-    for row in reader:
-        number = reader.line_num
-        where = f"{path}:{number}"
+    bad: list[str] = []
+
+    def parse(row: dict[str, Any], number: int) -> dict[str, Any] | None:
+        """One row's journal entry, None for a blank line; a problem raises ValueError."""
         if None in row or None in row.values():
-            raise EvalHarnessError(
-                f"{where}: {len(CSV_COLUMNS)} columns expected ({', '.join(CSV_COLUMNS)})"
-            )
+            raise ValueError(f"{len(CSV_COLUMNS)} columns expected ({', '.join(CSV_COLUMNS)})")
         if not any(str(v).strip() for v in row.values()):
-            continue  # a blank line
+            return None  # a blank line
         policy, task = row["policy"].strip(), row["task"].strip()
         if policy not in policies:
-            raise EvalHarnessError(
-                f"{where}: unknown policy {policy!r} (policies: {', '.join(policies)})"
-            )
+            raise ValueError(f"unknown policy {policy!r} (policies: {', '.join(policies)})")
         if task not in tasks:
-            raise EvalHarnessError(f"{where}: unknown task {task!r}")
+            raise ValueError(f"unknown task {task!r}")
         try:
             episode, trial = int(row["episode"]), int(row["trial"])
         except ValueError:
-            raise EvalHarnessError(f"{where}: episode and trial must be integers") from None
+            raise ValueError("episode and trial must be integers") from None
         key = f"{scenario.name}/{task}/{episode}/{trial}"
         if key not in planned:
-            raise EvalHarnessError(f"{where}: trial {key} is not in the scenario's plan")
+            raise ValueError(f"trial {key} is not in the scenario's plan")
         if (key, policy) in seen:
-            raise EvalHarnessError(
-                f"{where}: duplicate: {policy} {key} is also on line {seen[(key, policy)]}"
-            )
+            raise ValueError(f"duplicate: {policy} {key} is also on line {seen[(key, policy)]}")
         seen[(key, policy)] = number
         status = row["status"].strip().lower() or "ok"
         note = (row.get("note") or "").strip()
         if status == "invalid":
-            out.append(
-                _entry(
-                    key,
-                    policy,
-                    "error",
-                    [],
-                    False,
-                    f"invalid trial: {note}" if note else "invalid trial",
-                    None,
-                )
-            )
-            continue
+            reason = f"invalid trial: {note}" if note else "invalid trial"
+            return _entry(key, policy, "error", [], False, reason, None)
         if status != "ok":
-            raise EvalHarnessError(f"{where}: status must be ok or invalid, got {status!r}")
+            raise ValueError(f"status must be ok or invalid, got {status!r}")
         success = _truthy(row["success"]) if row["success"].strip() else None
         if success is None:
-            raise EvalHarnessError(f"{where}: success must be 1/0, true/false or yes/no")
+            raise ValueError("success must be 1/0, true/false or yes/no")
         reached = [s.strip() for s in row["stages"].split(";") if s.strip()]
         problem = check_stage_chain(reached, stages, success)
         if problem is not None:
-            raise EvalHarnessError(f"{where}: {problem}")
-        out.append(_entry(key, policy, "ok", reached, success, None, note or None))
+            raise ValueError(problem)
+        return _entry(key, policy, "ok", reached, success, None, note or None)
+
+    for row in reader:
+        try:
+            entry = parse(row, reader.line_num)
+        except ValueError as exc:
+            bad.append(f"{path}:{reader.line_num}: {exc}")
+            continue
+        if entry is not None:
+            out.append(entry)
+    if len(bad) == 1:
+        raise EvalHarnessError(bad[0])
+    if bad:
+        raise BadLines(f"{path}: {len(bad)} bad lines (listed above); nothing was written", bad)
     absent = [(k, p) for k in planned for p in policies if (k, p) not in seen]
     if absent:
         raise EvalHarnessError(
