@@ -1132,3 +1132,28 @@ def test_a_policy_without_checkpoints_refuses_one(tmp_path, cli):
                 "--out-dir", str(tmp_path / "sweep"))  # fmt: skip
     assert "takes no checkpoint" in one_line_error(sweep)
     assert not list((tmp_path / "sweep").glob("*.mcap"))
+
+
+# Round 3, 8. kill -9 of `run`: its orphaned workers exit without a word (no BrokenPipeError
+# tracebacks after the shell prompt).
+def test_after_kill_9_the_orphaned_workers_exit_silently(tmp_path):
+    import signal
+    import time
+
+    out = tmp_path / "k9.mcap"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "evalharness", "run", "--policy", f"{FAULTS}:Slow",
+         "--policy-arg", "delay=0.02", *SMOKE, "--workers", "2", "-o", str(out)],
+        stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, start_new_session=True,
+    )  # fmt: skip
+    def recorded():
+        return len(read_run(out).trials) if out.exists() else 0
+
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and recorded() < 1:
+        time.sleep(0.2)  # the workers are running trials once the first is recorded
+    assert recorded() >= 1
+    os.kill(proc.pid, signal.SIGKILL)  # the parent only: its workers are orphaned mid-trial
+    _, err = proc.communicate(timeout=120)  # returns once every writer of stderr has exited
+    assert "Traceback" not in err and "BrokenPipeError" not in err, err
+    assert len(read_run(out).trials) >= 1  # what was recorded survives the kill

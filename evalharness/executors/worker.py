@@ -9,6 +9,7 @@ interpreter (`runtime_worker`) run `worker_main`; the Ray actors reuse `load_wor
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -101,23 +102,26 @@ def worker_main(conn: Connection, spec: WorkerSpec) -> None:
             spec.reply_timeout,
         )
     except BaseException as exc:
-        conn.send(
-            (
-                "fatal",
-                f"{type(exc).__name__}: {exc}"
-                if not isinstance(exc, EvalHarnessError)
-                else str(exc),
+        with contextlib.suppress(OSError):  # the parent may be gone already
+            conn.send(
+                (
+                    "fatal",
+                    f"{type(exc).__name__}: {exc}"
+                    if not isinstance(exc, EvalHarnessError)
+                    else str(exc),
+                )
             )
-        )
         return
-    conn.send(("ready", os.getpid()))
     envs: dict[tuple[str, str], Any] = {}
     try:
+        conn.send(("ready", os.getpid()))
         while True:
             trial = conn.recv()
             if trial is None:
                 break
             conn.send(("result", run_cached(trial, suite, envs, policy, spec.adapter)))
+    except (EOFError, OSError):  # the parent is gone (kill -9): exit quietly, nobody to tell
+        pass
     finally:
         for env in envs.values():
             try:
