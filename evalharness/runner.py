@@ -39,6 +39,8 @@ from evalharness.service.local import (
 )
 from evalharness.suites import ResolvedSuite, Suite, check_tasks, package_version, resolve
 
+DEFAULT_MAX_ERROR_RATE = 0.2  # a run with more error/timeout trials than this is not a result
+
 
 @dataclass(frozen=True)
 class RunConfig:
@@ -56,6 +58,7 @@ class RunConfig:
     resume: bool = False
     retry_errors: bool = False
     max_errors: int | None = None
+    max_error_rate: float = DEFAULT_MAX_ERROR_RATE  # above it the run has no usable result
     command: str = ""
     policy_service: bool = False  # build the policy once, in a policy process (see service/)
     max_batch: int = 16
@@ -696,13 +699,35 @@ def _check_all_recorded(trials: Sequence[Trial], records: Sequence[TrialRecord],
         )
 
 
-def check_usable(records: Sequence[Mapping[str, Any]], out: Path, details: bool = True) -> None:
-    """RunFailed (exit 3) when a run file holds trials and none of them ended 'ok': a run in
-    which the policy or the env failed every time has no result to report. `details`: carry
-    the error summary (off when the caller printed it already)."""
-    if records and all(r["status"] != OK for r in records):
+def check_usable(
+    records: Sequence[Mapping[str, Any]],
+    out: Path,
+    details: bool = True,
+    max_error_rate: float = DEFAULT_MAX_ERROR_RATE,
+) -> None:
+    """RunFailed (exit 3) when a run file holds trials and none of them ended 'ok', or more of
+    them than `max_error_rate` ended in error or timeout: the success rates would count an
+    infrastructure failure as the policy's. `details`: carry the error summary (off when the
+    caller printed it already)."""
+    failed = sum(r["status"] != OK for r in records)
+    summary = format_error_groups(error_groups(records)) if details else ()
+    if records and failed == len(records):
         raise RunFailed(
             f"every one of the {len(records)} trials in {out} ended in error or timeout: there"
-            " is no result; fix the cause, then rerun with --retry-errors",
-            format_error_groups(error_groups(records)) if details else (),
+            f" is no result; {RETRY_ADVICE}",
+            summary,
         )
+    if records and failed / len(records) > max_error_rate:
+        raise RunFailed(
+            f"{failed} of the {len(records)} trials in {out} ({100 * failed / len(records):.0f}"
+            f" %) ended in error or timeout, more than --max-error-rate {max_error_rate:g}: the"
+            f" success rates would count them as the policy's failures; {RETRY_ADVICE}",
+            summary,
+        )
+
+
+RETRY_ADVICE = (
+    "if the cause was the infrastructure (a worker, the network, a timeout), rerun with"
+    " --resume --retry-errors; if you changed the policy's code to fix it, its outcomes are"
+    " another policy's: start a new run file"
+)

@@ -78,7 +78,7 @@ def _evaluate(
     on_run(f"{out}: {len(prepared.trials)} of {prepared.planned} trials to run")
     execute(prepared)
     run = read_run(out)
-    check_usable(run.records, out)
+    check_usable(run.records, out, max_error_rate=base.max_error_rate)
     return tuple(summarize(frame_outcomes(run.trials), scenario.task_names))
 
 

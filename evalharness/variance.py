@@ -120,7 +120,7 @@ def run_variance(
             on_run(f"{out}: {len(prepared.trials)} of {prepared.planned} trials to run")
             execute(prepared)
             run = read_run(out)
-            check_usable(run.records, out)
+            check_usable(run.records, out, max_error_rate=base.max_error_rate)
             rates.append(float(run.trials["success"].mean()))
             frames.append(run.trials)
         scenes = pd.concat(frames).groupby(["task", "episode"], sort=True)["success"]

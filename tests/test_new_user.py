@@ -1146,6 +1146,7 @@ def test_after_kill_9_the_orphaned_workers_exit_silently(tmp_path):
          "--policy-arg", "delay=0.02", *SMOKE, "--workers", "2", "-o", str(out)],
         stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, start_new_session=True,
     )  # fmt: skip
+
     def recorded():
         return len(read_run(out).trials) if out.exists() else 0
 
@@ -1157,3 +1158,33 @@ def test_after_kill_9_the_orphaned_workers_exit_silently(tmp_path):
     _, err = proc.communicate(timeout=120)  # returns once every writer of stderr has exited
     assert "Traceback" not in err and "BrokenPipeError" not in err, err
     assert len(read_run(out).trials) >= 1  # what was recorded survives the kill
+
+
+# Round 3, 3. A run that is mostly errors is not a result: exit 3 above --max-error-rate.
+def test_a_run_of_mostly_errors_exits_3_and_the_table_says_what_it_counted(tmp_path, cli):
+    plugin = tmp_path / "half.py"
+    plugin.write_text(
+        "from evalharness.policies.oracle import OraclePolicy\n"
+        "class Half(OraclePolicy):\n"
+        "    def reset(self, ctx):\n"
+        "        super().reset(ctx)\n"
+        "        self.task = ctx.task\n"
+        "    def act(self, obs):\n"
+        "        if self.task == 'reach-v3':\n"
+        "            raise RuntimeError('broken on reach')\n"
+        "        return super().act(obs)\n"
+    )
+    out = tmp_path / "half.mcap"
+    proc = cli("run", "--policy", f"{plugin}:Half", *SMOKE, "-o", str(out))
+    assert proc.returncode == 3, proc.stderr
+    assert "4 of the 8 trials ended in error or timeout: counted as failures above" in proc.stdout
+    last = proc.stderr.strip().splitlines()[-1]
+    assert last.startswith("error: 4 of the 8 trials in") and "(50 %)" in last
+    assert "more than --max-error-rate 0.2" in last and "--retry-errors" in last
+    assert "start a new run file" in last  # a code fix is another policy
+    assert len(read_run(out).trials) == 8  # nothing recorded is lost
+    tolerant = cli("run", "--policy", f"{plugin}:Half", *SMOKE, "-o", str(tmp_path / "t.mcap"),
+                   "--max-error-rate", "0.5")  # fmt: skip
+    assert tolerant.returncode == 0, tolerant.stderr
+    one = cli("run", "--policy", f"{FAULTS}:Raise", *SMOKE, "-o", str(tmp_path / "one.mcap"))
+    assert one.returncode == 0 and "1 of the 8 trials ended in error" in one.stdout

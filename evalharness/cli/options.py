@@ -110,6 +110,15 @@ execution_options = _stack(
             help="Stop (exit 3) once more than N trials of this session failed with error/timeout.",
         ),
         click.option(
+            "--max-error-rate",
+            type=FiniteFloatRange(0, 1),
+            default=0.2,
+            show_default=True,
+            metavar="FRACTION",
+            help="Exit 3 (no usable result) when more than this fraction of the run's trials"
+            " ended in error/timeout; the run file keeps them.",
+        ),
+        click.option(
             "--executor",
             type=click.Choice(["local", "ray"]),
             default="local",

@@ -132,6 +132,7 @@ def run(
     executor: str,
     ray_address: str | None,
     max_errors: int | None,
+    max_error_rate: float,
     quiet: bool,
     force: bool,
     retry_errors: bool,
@@ -180,6 +181,7 @@ def run(
         resume=resume,
         retry_errors=retry_errors,
         max_errors=max_errors,
+        max_error_rate=max_error_rate,
         policy_service=policy_service,
         max_batch=max_batch,
         max_wait_ms=max_wait_ms,
@@ -230,7 +232,7 @@ def run(
     if prepared.monitor is not None and prepared.monitor.decision is not None:
         click.echo(describe(prepared.monitor.decision))
     click.echo(f"run file: {cfg.out} ({len(everything)} trials)")
-    check_usable(everything, cfg.out, details=False)
+    check_usable(everything, cfg.out, details=False, max_error_rate=cfg.max_error_rate)
 
 
 class _Progress:

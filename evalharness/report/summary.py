@@ -21,4 +21,12 @@ def render_summary(rows: Sequence[TaskSummary]) -> str:
         ]
         for r in rows
     ]
-    return render(headers, body)
+    table = render(headers, body)
+    pooled = next((r for r in rows if r.task == "pooled"), None)
+    failed = (pooled.errors + pooled.timeouts) if pooled is not None else 0
+    if pooled is None or not failed:
+        return table
+    return (
+        f"{table}\n{failed} of the {pooled.trials} trials ended in error or timeout: counted as"
+        " failures above (`compare --errors exclude` leaves their pairs out)"
+    )
