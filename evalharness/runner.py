@@ -663,8 +663,7 @@ def execute(
                 raise RunFailed(
                     f"stopped after {errors} failed trials (error/timeout) in this session"
                     f" (--max-errors {cfg.max_errors}); {writer.count} trials are recorded in"
-                    f" {cfg.out}; most frequent cause: {groups[0].message}; fix the cause, then"
-                    " rerun with --retry-errors",
+                    f" {cfg.out}; most frequent cause: {groups[0].message}; {RETRY_ADVICE}",
                     format_error_groups(groups),
                 )
 

@@ -273,7 +273,8 @@ def test_a_hung_server_is_bounded_by_the_trial_timeout(tmp_path, cli):
             "--episodes", "1", "--trials", "2", "--workers", "1", "--trial-timeout", "5",
             "--quiet", "-o", str(tmp_path / "h.mcap"), env={"EVALHARNESS_TOKEN": TOKEN},
         )  # fmt: skip
-    assert proc.returncode == 0, proc.stderr
+    # bounded: the hung trial is a timeout, the run ends; 1 of 2 is above --max-error-rate
+    assert proc.returncode == 3 and "more than --max-error-rate 0.2" in proc.stderr, proc.stderr
     status = dict(
         zip(*[read_run(tmp_path / "h.mcap").trials[c] for c in ("key", "status")], strict=False)
     )

@@ -28,10 +28,12 @@ INTERNAL_ERROR = 70  # EX_SOFTWARE (sysexits.h)
 
 _MEANINGS = {
     0: "success",
-    1: "gate failed (significant regression, or required improvement not shown)",
+    1: "gate failed or inconclusive (a significant regression, no regression of --margin"
+    " ruled out, or the required improvement not shown)",
     2: "bad input or usage (unknown suite, malformed file, runs that cannot be paired)",
-    3: "no usable result: stopped by --max-errors, every trial ended in error/timeout, or"
-    " the policy server is gone (the run file is valid; --resume continues it)",
+    3: "no usable result: stopped by --max-errors, more error/timeout trials than"
+    " --max-error-rate, every trial ended in error/timeout, or the policy server is gone (the"
+    " run file is valid; --resume continues it)",
     4: "replay did not reproduce a recorded outcome (each difference is listed)",
     130: "interrupted (Ctrl-C / SIGTERM; the run file is valid; the resume command is printed)",
     INTERNAL_ERROR: "internal error (a bug; --debug shows the traceback)",
