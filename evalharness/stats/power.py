@@ -46,15 +46,18 @@ def _tail(k: np.ndarray, n: int) -> np.ndarray:
     return cdf
 
 
+def _split(d: int, method: str, threshold: int) -> tuple[np.ndarray, np.ndarray, str]:
+    """Every b in 0..d, its c = d - b, and the method the auto rule picks for d pairs."""
+    b = np.arange(d + 1)
+    used = ("exact" if d < threshold else "yates") if method == "auto" else method
+    return b, d - b, used
+
+
 def _p_values(d: int, method: str, threshold: int) -> np.ndarray:
     """Two-sided McNemar p values for every b in 0..d with b + c = d (vectorised)."""
-    b = np.arange(d + 1)
-    c = d - b
     if d == 0:
         return np.ones(1)
-    used = method
-    if method == "auto":
-        used = "exact" if d < threshold else "yates"
+    b, c, used = _split(d, method, threshold)
     if used in ("exact", "midp"):
         low = np.minimum(b, c)
         exact = np.minimum(1.0, 2 * _tail(low, d))
@@ -69,13 +72,9 @@ def _p_values(d: int, method: str, threshold: int) -> np.ndarray:
 def _one_sided_p_values(d: int, method: str, threshold: int) -> np.ndarray:
     """One-sided McNemar p values (H1 b > c: `mcnemar.mcnemar_one_sided` "greater") for every
     b in 0..d with b + c = d (vectorised; the same methods and auto rule)."""
-    b = np.arange(d + 1)
-    c = d - b
     if d == 0:
         return np.ones(1)
-    used = method
-    if method == "auto":
-        used = "exact" if d < threshold else "yates"
+    b, c, used = _split(d, method, threshold)
     if used == "exact":
         return np.minimum(1.0, _tail(c, d))  # P(X >= b) = P(X <= c) by symmetry
     if used == "midp":
