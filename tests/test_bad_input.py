@@ -81,6 +81,10 @@ ROWS = {
         lambda t, s: ["--suite", str(s), "--checkpoint", str(t / "nope.pt")],
         "checkpoint not found",
     ),
+    "checkpoint for a policy without one": (
+        lambda t, s: ["--suite", str(s), "--checkpoint", __file__],
+        "takes no checkpoint",
+    ),
 }
 
 

@@ -143,6 +143,7 @@ def test_help_does_not_import_simulators():
         (["--suite", "smoke", "--workers", "0"], "Invalid value for '--workers'"),
         (["--suite", "smoke", "--policy-arg", "noise_std=-1"], "noise_std must be a number >= 0"),
         (["--suite", "smoke", "--checkpoint", "/nonexistent/ck.pt"], "checkpoint not found"),
+        (["--suite", "smoke", "--checkpoint", __file__], "plugin 'oracle' takes no checkpoint"),
     ],
 )
 def test_bad_input_exits_2_with_one_line(args, message, tmp_path, cli):
