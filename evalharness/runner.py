@@ -380,7 +380,8 @@ def prepare(cfg: RunConfig) -> PreparedRun:
     check_output(cfg.out, cfg.force, cfg.resume)
     if cfg.max_errors is not None and cfg.max_errors < 0:
         raise EvalHarnessError(f"--max-errors must be >= 0, got {cfg.max_errors}")
-    if cfg.checkpoint is not None and not Path(cfg.checkpoint).exists():
+    served_elsewhere = cfg.policy.startswith(("remote:", "openpi:"))  # those refuse one
+    if cfg.checkpoint is not None and not served_elsewhere and not Path(cfg.checkpoint).exists():
         raise EvalHarnessError(f"checkpoint not found: {cfg.checkpoint}")  # before any build
     cfg = replace(cfg, resolved=cfg.adapter)  # the registry is asked here at the latest, once
     adapter = cfg.adapter
