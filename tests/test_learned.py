@@ -60,7 +60,10 @@ def test_checkpoint_layout_and_config(checkpoints):
     data = torch.load(saved["early_fusion"][-1], weights_only=False)
     assert data["epoch"] == 2 and data["config"]["variant"] == "early_fusion"
     assert list(data["training"]["tasks"]) == ["reach-v3"]
-    # same arguments, same weights: training is seeded
+    # same arguments, same weights: training is seeded, and its thread count is its own (a
+    # policy built in this process before, as the image policy's test does, sets 1 thread)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
     again = train(
         TrainConfig(
             variant="early_fusion",
@@ -73,6 +76,8 @@ def test_checkpoint_layout_and_config(checkpoints):
         ),
         log=lambda line: None,
     )
+    assert torch.get_num_threads() == 1  # restored
+    torch.set_num_threads(threads)
     first = torch.load(saved["early_fusion"][0], weights_only=False)["state_dict"]
     second = torch.load(again[0], weights_only=False)["state_dict"]
     assert all(torch.equal(first[k], second[k]) for k in first)

@@ -344,6 +344,8 @@ def test_a_trial_that_kills_its_worker_is_an_error_after_bounded_attempts(cluste
         cluster.address,
         "--workers",
         "2",
+        "--max-error-rate",
+        "0.5",  # 1 of its 4 trials kills its worker: an error, on purpose
     )
     assert proc.returncode == 0, proc.stderr
     recorded = read_run(out)

@@ -417,7 +417,7 @@ def test_recorded_errors_and_timeouts_are_replayed_not_counted_as_unreproducible
         out = tmp_path / f"{name}.mcap"
         proc = cli(
             "run", "--policy", f"{FAULTS}:{name}", "--suite", str(scenario), "-o", str(out),
-            "--workers", "1", env=env,
+            "--workers", "1", "--max-error-rate", "1", env=env,  # 1 of 2 trials: an error
         )  # fmt: skip
         assert proc.returncode == 0, proc.stderr
         trials = read_run(out).trials

@@ -199,7 +199,10 @@ def train(cfg: TrainConfig, log: Callable[[str], None] = print) -> list[Path]:
         f"collected {n} samples from {cfg.demos_per_task} demos x {len(cfg.tasks)} tasks"
         f" in {time.perf_counter() - start:.1f} s"
     )
-    torch.set_num_threads(max(1, torch.get_num_threads()))
+    # a fixed thread count, whatever this process set before (a policy built in-process sets
+    # 1): a kernel's reduction order, hence the weights' last bits, depends on it
+    previous = torch.get_num_threads()
+    torch.set_num_threads(training_threads())
     with torch.random.fork_rng(devices=[]):  # seeded init without touching the global RNG
         torch.manual_seed(cfg.seed)
         net = build_net(model_cfg)
@@ -248,4 +251,12 @@ def train(cfg: TrainConfig, log: Callable[[str], None] = print) -> list[Path]:
     (Path(cfg.out_dir) / cfg.variant / "training.json").write_text(
         json.dumps(asdict(cfg), indent=2, default=list)
     )
+    torch.set_num_threads(previous)
     return saved
+
+
+def training_threads() -> int:
+    """The CPU threads training uses: every core this process may run on."""
+    if hasattr(os, "sched_getaffinity"):
+        return max(1, len(os.sched_getaffinity(0)))
+    return max(1, os.cpu_count() or 1)
