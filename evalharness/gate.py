@@ -186,12 +186,18 @@ def _check(t: TableResult, require: str, alpha: float, p: float, p_label: str, h
     return Check(name, False, f"improvement not shown at alpha={alpha}: {text}")
 
 
+def _bound_confidence(alpha: float, alternative: str) -> float:
+    """The two-sided confidence whose upper limit is the gate's one-sided bound: its test's
+    level, alpha one-sided, or alpha / 2 per side with the two-sided rule."""
+    return 1 - alpha if alternative == "two-sided" else 1 - 2 * alpha
+
+
 def upper_bound(t: TableResult, alpha: float, alternative: str, regression: bool) -> float:
     """The one-sided upper confidence bound, at the gate's level, of the regression (baseline
     minus candidate) or, with ``regression=False``, of the improvement (candidate minus
     baseline), as a fraction: Tango's score interval over the pairs ("scenes") or the
     cluster-robust t interval over scenes ("population"). 1 when there are no pairs."""
-    confidence = 1 - alpha if alternative == "two-sided" else 1 - 2 * alpha
+    confidence = _bound_confidence(alpha, alternative)
     if t.n == 0:
         return 1.0
     worse, better = (t.cluster_b, t.cluster_c) if regression else (t.cluster_c, t.cluster_b)
@@ -218,7 +224,7 @@ def pairs_for_margin(
         half = upper_bound(t, alpha, alternative, regression) - estimate
         scale = (half / (margin - estimate)) ** 2
         return max(t.n, math.ceil(t.n * scale))
-    confidence = 1 - alpha if alternative == "two-sided" else 1 - 2 * alpha
+    confidence = _bound_confidence(alpha, alternative)
     b, c = (t.b, t.c) if regression else (t.c, t.b)
 
     def bound(n: int) -> float:
@@ -258,7 +264,7 @@ def _margin_check(
     if pooled.passed != regression:
         return None
     m = margin / 100
-    level = f"{100 * (1 - alpha / 2 if alternative == 'two-sided' else 1 - alpha):g}%"
+    level = f"{100 * (1 + _bound_confidence(alpha, alternative)) / 2:g}%"  # one-sided
     method = "cluster-robust t" if t.inference == "population" else "Tango"
     bound = upper_bound(t, alpha, alternative, regression)
     what = "regression" if regression else "improvement"

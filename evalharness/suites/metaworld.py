@@ -55,7 +55,7 @@ def _default_instruction(task: str) -> str:
     return task.removesuffix("-v3").replace("-", " ")
 
 
-def _camera_options(options: Mapping[str, Any]) -> tuple[bool, list[str], int]:
+def camera_options(options: Mapping[str, Any]) -> tuple[bool, list[str], int]:
     camera_obs = options.get("camera_obs", False)
     cameras = options.get("cameras", ["corner"])
     size = options.get("camera_size", 128)
@@ -80,7 +80,7 @@ def _camera_options(options: Mapping[str, Any]) -> tuple[bool, list[str], int]:
 
 def check_option_values(options: Mapping[str, Any]) -> None:
     """Refuse bad camera settings before any trial runs (`ResolvedSuite.check_options`)."""
-    _camera_options(options)
+    camera_options(options)
 
 
 class MetaWorldTaskEnv:
@@ -92,7 +92,7 @@ class MetaWorldTaskEnv:
             raise EvalHarnessError(
                 f"metaworld: unknown option(s) {sorted(unknown)}; options are {sorted(OPTIONS)}"
             )
-        self.camera_obs, self.cameras, self.camera_size = _camera_options(options)
+        self.camera_obs, self.cameras, self.camera_size = camera_options(options)
         self.render = self.camera_obs and render  # only for a policy that reads images
         self.task = task
         self._env = ALL_V3_ENVIRONMENTS[task]()

@@ -4,6 +4,7 @@ CNN on one camera with the same flow-matching head."""
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 
 import torch
@@ -72,6 +73,22 @@ class FlowMatching(nn.Module):
 
     cfg: ModelConfig
     head: nn.Sequential
+    condition: Callable[..., torch.Tensor]  # the subclass's inputs -> (B, D)
+
+    def loss(
+        self,
+        inputs: Sequence[torch.Tensor | None],
+        actions: torch.Tensor,
+        eps: torch.Tensor,
+        k: torch.Tensor,
+    ) -> torch.Tensor:
+        """Flow matching (eq. 2) conditioned on `inputs` (the subclass's `condition`)."""
+        return self.flow_loss(self.condition(*inputs), actions, eps, k)
+
+    def sample(self, inputs: Sequence[torch.Tensor | None], eps: torch.Tensor) -> torch.Tensor:
+        """An action chunk (B, H, 4) integrated from the noise eps, conditioned on `inputs`."""
+        with torch.no_grad():
+            return self.integrate(self.condition(*inputs), eps)
 
     def velocity(self, cond: torch.Tensor, noisy: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
         """v_theta(a^k, cond, k): (B, D), (B, H, 4), (B,) -> (B, H, 4)."""
@@ -87,7 +104,6 @@ class FlowMatching(nn.Module):
         v = self.velocity(cond, noisy, k)
         return ((v - target) ** 2).mean()
 
-    @torch.no_grad()
     def integrate(self, cond: torch.Tensor, eps: torch.Tensor) -> torch.Tensor:
         """Integrate K Euler steps from the given noise eps (B, H, 4) at k = 0 to k = 1:
         d a^k / dk = a - eps = -v."""
@@ -140,29 +156,6 @@ class FlowPolicyNet(FlowMatching):
             x = self.fusion(x, g)
         return x.mean(dim=1)
 
-    def loss(
-        self,
-        visual: torch.Tensor,
-        geometric: torch.Tensor | None,
-        task: torch.Tensor,
-        actions: torch.Tensor,
-        eps: torch.Tensor,
-        k: torch.Tensor,
-    ) -> torch.Tensor:
-        """Flow matching (eq. 2) conditioned on the tokens."""
-        return self.flow_loss(self.condition(visual, geometric, task), actions, eps, k)
-
-    def sample(
-        self,
-        visual: torch.Tensor,
-        geometric: torch.Tensor | None,
-        task: torch.Tensor,
-        eps: torch.Tensor,
-    ) -> torch.Tensor:
-        """An action chunk (B, H, 4) integrated from the noise eps."""
-        with torch.no_grad():
-            return self.integrate(self.condition(visual, geometric, task), eps)
-
 
 class SpatialSoftmax(nn.Module):
     """Feature maps (B, C, H, W) -> the expected image position of each channel's activation
@@ -214,23 +207,6 @@ class ImageFlowNet(FlowMatching):
         """(B, D) from images (B, 3, S, S), proprioception (B, 4) and task ids (B,)."""
         x = torch.cat([self.encoder(image), proprio], dim=1)
         return self.trunk(self.embed(x) + self.task_embed(task))
-
-    def loss(
-        self,
-        image: torch.Tensor,
-        proprio: torch.Tensor,
-        task: torch.Tensor,
-        actions: torch.Tensor,
-        eps: torch.Tensor,
-        k: torch.Tensor,
-    ) -> torch.Tensor:
-        return self.flow_loss(self.condition(image, proprio, task), actions, eps, k)
-
-    def sample(
-        self, image: torch.Tensor, proprio: torch.Tensor, task: torch.Tensor, eps: torch.Tensor
-    ) -> torch.Tensor:
-        with torch.no_grad():
-            return self.integrate(self.condition(image, proprio, task), eps)
 
 
 def build_net(cfg: ModelConfig) -> FlowPolicyNet | ImageFlowNet:

@@ -155,18 +155,21 @@ class LearnedPolicy:
         return self._sample_blocks(
             requests,
             lambda rows: (
-                self._block(visual[rows], torch.float32),
-                self._block(geometric[rows], torch.float32) if geometric else None,
-                self._block(tasks[rows], torch.long),
+                (
+                    self._block(visual[rows], torch.float32),
+                    self._block(geometric[rows], torch.float32) if geometric else None,
+                    self._block(tasks[rows], torch.long),
+                ),
                 self._block(eps[rows], torch.float32),
             ),
         )
 
     def _sample_blocks(
-        self, requests: Sequence[ActRequest], inputs: Callable[[slice], tuple[Any, ...]]
+        self, requests: Sequence[ActRequest], inputs: Callable[[slice], tuple[Any, Any]]
     ) -> list[np.ndarray]:
         """The network's chunks for `requests`, evaluated on blocks of BLOCK rows (`inputs`
-        builds one block's padded tensors from its rows), clipped to each trial's bounds."""
+        builds one block's padded tensors from its rows: the network's inputs and the noise),
+        clipped to each trial's bounds."""
         out: list[np.ndarray] = []
         for start in range(0, len(requests), BLOCK):
             rows = slice(start, min(start + BLOCK, len(requests)))
@@ -243,12 +246,12 @@ class ImageFlow(LearnedPolicy):
         self.image_shape = (self.cfg.image_size, self.cfg.image_size, 3)
 
     def check_options(self, options: Mapping[str, Any], task: str) -> None:
-        """Refuse a task whose suite options do not render the checkpoint's camera at its size."""
-        if (
-            not options.get("camera_obs", False)
-            or self.cfg.camera not in options.get("cameras", ["corner"])
-            or options.get("camera_size", 128) != self.cfg.image_size
-        ):
+        """Refuse a task whose suite options do not render the checkpoint's camera at its size
+        (read as the Meta-World adapter reads them, defaults included)."""
+        from evalharness.suites.metaworld import camera_options
+
+        rendered, cameras, size = camera_options(options)
+        if not rendered or self.cfg.camera not in cameras or size != self.cfg.image_size:
             raise EvalHarnessError(
                 f"plugin 'image_flow' reads the {self.cfg.camera} camera at"
                 f" {self.cfg.image_size} x {self.cfg.image_size}; task {task} does not render it"
@@ -289,9 +292,11 @@ class ImageFlow(LearnedPolicy):
         return self._sample_blocks(
             requests,
             lambda rows: (
-                image_input(self._block(frames[rows], torch.uint8)),
-                self._block(proprio[rows], torch.float32),
-                self._block(tasks[rows], torch.long),
+                (
+                    image_input(self._block(frames[rows], torch.uint8)),
+                    self._block(proprio[rows], torch.float32),
+                    self._block(tasks[rows], torch.long),
+                ),
                 self._block(eps[rows], torch.float32),
             ),
         )

@@ -160,7 +160,6 @@ def train(cfg: TrainConfig, log: Callable[[str], None] = print) -> list[Path]:
     from evalharness.policies.learned.model import (
         IMAGE_VARIANTS,
         VARIANTS,
-        ImageFlowNet,
         ModelConfig,
         build_net,
         image_input,
@@ -219,12 +218,13 @@ def train(cfg: TrainConfig, log: Callable[[str], None] = print) -> list[Path]:
             acts = tensors["actions"][idx]
             eps = torch.randn(acts.shape, generator=gen)
             k = torch.rand(len(idx), generator=gen)
-            if isinstance(net, ImageFlowNet):
-                frames = image_input(tensors["image"][idx])
-                loss = net.loss(frames, tensors["proprio"][idx], tensors["task"][idx], acts, eps, k)
+            inputs: tuple[torch.Tensor, torch.Tensor | None]
+            if images:
+                inputs = (image_input(tensors["image"][idx]), tensors["proprio"][idx])
             else:
                 geo = tensors["geometric"][idx] if cfg.variant != "baseline" else None
-                loss = net.loss(tensors["visual"][idx], geo, tensors["task"][idx], acts, eps, k)
+                inputs = (tensors["visual"][idx], geo)
+            loss = net.loss((*inputs, tensors["task"][idx]), acts, eps, k)
             opt.zero_grad()
             loss.backward()
             opt.step()
