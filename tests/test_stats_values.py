@@ -518,6 +518,12 @@ def test_the_one_sided_plan_is_the_power_of_the_gates_test():
     assert one.pairs < two.pairs and one.alternative == "one-sided"
     improvement = exact_power(n, p01, p10, 0.05, "exact", 10**6, "one-sided")
     assert improvement == pytest.approx(got, abs=1e-12)  # the mirror: the test of "less"
+    # the README's example: the pairs plan prints for p10 0.05, p01 0.45, each sidedness
+    from pathlib import Path
+
+    readme = " ".join((Path(__file__).resolve().parents[1] / "README.md").read_text().split())
+    one, two = plan(0.05, 0.45, alternative="one-sided"), plan(0.05, 0.45)
+    assert f"{one.pairs} instead of {two.pairs} for p10 = 0.05, p01 = 0.45" in readme
 
 
 def test_plan_warns_on_a_thin_pilot_and_plans_conservatively(tmp_path, cli):
