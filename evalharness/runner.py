@@ -121,6 +121,11 @@ def default_out(
     file stem and 8 hex digits of SHA-256 of its absolute path (`epoch_80-1a2b3c4d`); the
     arguments part the first 8 hex digits of SHA-256 of their canonical JSON."""
     parts = [scenario.name, _slug(policy.removeprefix("plugin:"))]
+    if policy.startswith("lerobot:"):  # a policy directory: its name, as a checkpoint's
+        directory = Path(policy.removeprefix("lerobot:"))
+        name = directory.parent.name if directory.name == "pretrained_model" else directory.name
+        where = hashlib.sha256(str(directory.resolve()).encode()).hexdigest()[:8]
+        parts = [scenario.name, "lerobot", _slug(f"{name}-{where}")]
     if checkpoint:
         ck = Path(checkpoint)
         where = hashlib.sha256(str(ck.resolve()).encode()).hexdigest()[:8]
@@ -168,6 +173,8 @@ def run_info(
         }
         if cfg.policy.startswith("openpi:"):
             service["mode"] = "openpi"
+        if cfg.policy.startswith("lerobot:"):
+            service["runtime"] = "lerobot"  # the interpreter that served it (its versions: policy)
         if not cfg.policy_service:
             service["address"] = cfg.policy.partition(":")[2]
     return {
@@ -319,11 +326,42 @@ def _runtime_of(cfg: RunConfig) -> Any:
     return get_runtime(name).require(f"the {cfg.scenario.adapter} suite")
 
 
+def lerobot_spec(cfg: RunConfig) -> RunConfig:
+    """`--policy lerobot --checkpoint DIR` (what `sweep --checkpoints` gives each epoch) is
+    `--policy lerobot:DIR`: a LeRobot policy's checkpoint is its directory."""
+    if cfg.policy in ("lerobot", "lerobot:") and cfg.checkpoint is not None:
+        return replace(cfg, policy=f"lerobot:{cfg.checkpoint}", checkpoint=None)
+    if cfg.policy in ("lerobot", "lerobot:"):
+        raise EvalHarnessError(
+            "--policy lerobot needs the policy's directory: lerobot:DIR (or --checkpoint DIR)"
+        )
+    return cfg
+
+
+def _lerobot_dir(cfg: RunConfig) -> Any:
+    """The LeRobot policy directory of a `lerobot:DIR` run (its config read, checked), or None."""
+    if not cfg.policy.startswith("lerobot:"):
+        return None
+    from evalharness.policies.lerobot_dir import LeRobotDir, parse_lerobot
+
+    if cfg.checkpoint is not None or cfg.policy_args:
+        raise EvalHarnessError(
+            "a LeRobot policy is its directory (lerobot:DIR): it takes no --checkpoint and no"
+            " --policy-arg"
+        )
+    return LeRobotDir.load(parse_lerobot(cfg.policy))
+
+
 def _reads_images(policy: str, args: Mapping[str, Any] | None = None) -> bool:
     """Whether the policy reads camera images (a plugin class may say `needs_images = False`;
-    a remote policy is assumed to; an openpi client's preset says)."""
+    a remote policy is assumed to; an openpi client's preset says; a LeRobot policy's config
+    declares)."""
     if policy.startswith("remote:"):
         return True
+    if policy.startswith("lerobot:"):
+        from evalharness.policies.lerobot_dir import LeRobotDir, parse_lerobot
+
+        return LeRobotDir.load(parse_lerobot(policy)).reads_images
     if policy.startswith("openpi:"):
         from evalharness.policies.openpi import DEFAULT_PRESET, PRESETS
 
@@ -337,9 +375,14 @@ def _reads_images(policy: str, args: Mapping[str, Any] | None = None) -> bool:
 def check_ignored_options(cfg: RunConfig) -> None:
     """Refuse an option that would do nothing in this run, rather than silently run otherwise
     than the user asked (say, locally when a cluster address was given)."""
+    cfg = lerobot_spec(cfg)
     defaults = RunConfig(cfg.policy, cfg.scenario, cfg.out)
     remote = cfg.policy.startswith(("remote:", "openpi:"))
-    served = cfg.policy_service or (cfg.adapter.implies_service and not remote)
+    served = (
+        cfg.policy_service
+        or (cfg.adapter.implies_service and not remote)
+        or cfg.policy.startswith("lerobot:")  # always served, by the LeRobot runtime
+    )
     if cfg.ray_address is not None and cfg.executor != "ray":
         raise EvalHarnessError(
             "--ray-address is the cluster of --executor ray: add --executor ray (or drop"
@@ -373,6 +416,7 @@ def prepare(cfg: RunConfig) -> PreparedRun:
     """Validate everything a run needs before any trial starts; raise EvalHarnessError."""
     from evalharness.policies.loader import build_policy
 
+    cfg = lerobot_spec(cfg)
     if cfg.retry_errors:
         cfg = replace(cfg, resume=True)  # retrying the failed trials continues the file
     if cfg.force and cfg.resume:
@@ -394,6 +438,20 @@ def prepare(cfg: RunConfig) -> PreparedRun:
     remote = cfg.policy.startswith("remote:")
     openpi = cfg.policy.startswith("openpi:")
     runtime = _runtime_of(cfg)
+    policy_runtime = None
+    lerobot = _lerobot_dir(cfg)
+    if lerobot is not None:  # served by the LeRobot runtime's interpreter, always
+        from evalharness.runtime import get_runtime
+
+        lerobot.check_adapter(cfg.scenario.adapter)
+        lerobot.check_trials(cfg.scenario.adapter, cfg.scenario.trials(cfg.repeat))
+        if cfg.executor == "ray":
+            raise EvalHarnessError(
+                "a LeRobot policy is served by the LeRobot runtime on this machine: use the"
+                " local executor (--executor local)"
+            )
+        policy_runtime = get_runtime("lerobot").require("a LeRobot policy")
+        cfg = replace(cfg, policy_service=True)
     if runtime is not None and not remote and not openpi and not cfg.policy_service:
         # the policy stays in this environment, served to the runtime's workers
         cfg = replace(cfg, policy_service=True)
@@ -458,6 +516,7 @@ def prepare(cfg: RunConfig) -> PreparedRun:
                 cfg.max_batch,
                 cfg.max_wait_ms,
                 cfg.policy_instances,
+                policy_runtime,
             )
         if service is not None or remote:
             target = service.spec if service is not None else cfg.policy
@@ -488,7 +547,11 @@ def prepare(cfg: RunConfig) -> PreparedRun:
             preload = adapter.modules
         else:
             spec = WorkerSpec(
-                cfg.scenario.adapter, cfg.policy, cfg.checkpoint, dict(cfg.policy_args)
+                cfg.scenario.adapter,
+                cfg.policy,
+                cfg.checkpoint,
+                dict(cfg.policy_args),
+                cameras=_reads_images(cfg.policy),  # in-process too: no frames nobody reads
             )
             preload = [*adapter.modules, *policy_modules(cfg.policy)]
         if cfg.executor == "ray":

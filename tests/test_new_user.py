@@ -383,8 +383,16 @@ def _bad_invocations(tmp_path):
             ["replay", str(good), "--all", "-o", str(tmp_path / "r.mcap"), "--cameras", ","],
             ["replay", str(good), "--all"],
         ],
+        "export": [
+            ["export", str(good), "--all"],
+            ["export", str(good), "--lerobot", str(tmp_path / "ds")],
+            ["export", str(good), "--lerobot", str(tmp_path / "ds"), "--all", "--successes"],
+            ["export", str(tmp_path / "missing.mcap"), "--lerobot", str(tmp_path / "ds"), "--all"],
+            ["export", str(good), "--lerobot", str(tmp_path / "ds"), "--all", "--camera-size", "8"],
+        ],
         "serve": [
             ["serve", "--policy", "plugin:oracle", "--port", "0", "--host", "0.0.0.0"],
+            ["serve", "--policy", f"lerobot:{tmp_path / 'no-policy'}", "--port", "0"],
             ["serve", "--policy", "plugin:nope", "--port", "0"],
             ["serve", "--policy", "plugin:oracle", "--port", "70000"],
             ["serve", "--policy", "remote:127.0.0.1:1", "--port", "0"],

@@ -52,6 +52,10 @@ _COMMANDS = {
     "report": ("evalharness.cli.report:report", "A self-contained HTML report of a comparison."),
     "gate": ("evalharness.cli.gate:gate", "Fail a build on a significant regression."),
     "inspect": ("evalharness.cli.inspect:inspect_cmd", "Show what a run file holds."),
+    "export": (
+        "evalharness.cli.export:export",
+        "Write recorded trials as a LeRobot dataset (for lerobot-train).",
+    ),
     "correlate": (
         "evalharness.cli.correlate:correlate",
         "Correlate a recorded metric with success.",

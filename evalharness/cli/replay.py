@@ -147,11 +147,14 @@ def replay(
             ) from None
     plan = planned_trials(run)  # the scenario rebuilds the recorded trial set, before any work
     chosen = select(run, plan, keys, failures, every)
+    if any(t.options.get("camera_obs") for t in plan.values()):
+        os.environ.setdefault("MUJOCO_GL", "egl")  # as `run`: observations render offscreen
     if not chosen:
         click.echo(f"no {'failed ' if failures else ''}trials in {run_file}: nothing to replay")
         return
     recorded = run.info["policy"]
     openpi = str(recorded["spec"]).startswith("openpi:")
+    lerobot_service: Any = None
     if policy_spec is not None and policy_spec.startswith("openpi:") and not openpi:
         raise EvalHarnessError(
             f"--policy openpi:... replays a run of an openpi policy; {run_file} was recorded"
@@ -181,6 +184,27 @@ def replay(
             raise EvalHarnessError("--checkpoint is the server's with --policy remote:...")
         policy = build_policy(policy_spec)
         identity = dict(policy.identity["served"])
+    elif str(recorded["spec"]).startswith("lerobot:"):  # served by the LeRobot runtime
+        from evalharness.policies.lerobot_dir import LeRobotDir, parse_lerobot
+        from evalharness.runtime import get_runtime
+        from evalharness.service.local import start_local_service
+
+        if checkpoint is not None:
+            raise EvalHarnessError(
+                "a LeRobot policy is its directory (lerobot:DIR): no --checkpoint"
+            )
+        LeRobotDir.load(parse_lerobot(str(recorded["spec"])))
+        policy_runtime = get_runtime("lerobot").require("replay of a LeRobot policy")
+        lerobot_service = start_local_service(
+            str(recorded["spec"]), None, {}, 16, 0.0, runtime=policy_runtime
+        )
+        try:
+            lerobot_service.wait_ready()
+            policy = build_policy(lerobot_service.spec, None, {}, lerobot_service.token)
+        except BaseException:
+            lerobot_service.stop()
+            raise
+        identity = dict(policy.identity["served"])
     else:
         ckpt = checkpoint if checkpoint is not None else recorded.get("checkpoint")
         if ckpt is not None and not Path(ckpt).exists():
@@ -190,7 +214,7 @@ def replay(
             )
         identity = policy_identity(recorded["spec"], ckpt, recorded.get("args"))
         policy = None
-    service = None
+    service = lerobot_service
     served: tuple[str, str | None] | None = None  # the policy server a runtime's child uses
     needs_images = True
     try:

@@ -7,6 +7,7 @@ import ipaddress
 import json
 import os
 import socket
+import sys
 from pathlib import Path
 
 import click
@@ -56,6 +57,26 @@ _SERVE_EXITS = {
     2: "bad input or usage (unknown policy, bad token, address not loopback or in use)",
     130: "stopped by Ctrl-C or SIGTERM (clients are told 1001 going away)",
 }
+
+
+def _into_lerobot_runtime(policy_spec: str) -> None:
+    """A LeRobot policy is served by the LeRobot runtime's interpreter: this process becomes
+    that one (same arguments, same open descriptors), unless it is that one already."""
+    import importlib.util
+
+    from evalharness.policies.lerobot_dir import LeRobotDir, parse_lerobot
+
+    LeRobotDir.load(parse_lerobot(policy_spec))  # a wrong directory: one line, here
+    if importlib.util.find_spec("lerobot") is not None:
+        return
+    from evalharness.runtime import get_runtime
+    from evalharness.runtime.base import cli_command
+
+    runtime = get_runtime("lerobot").require("a LeRobot policy")
+    command = cli_command(runtime, sys.argv[1:])
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os.execve(command[0], command, runtime.environ())  # the token and all else pass on
 
 
 @click.command(
@@ -185,6 +206,8 @@ def serve(
             "serve builds a local policy (plugin:NAME, module:attr, file.py:attr); a remote:"
             " policy is served already"
         )
+    if policy_spec.startswith("lerobot:"):
+        _into_lerobot_runtime(policy_spec)
     token = os.environ.get(TOKEN_ENV) or ""
     generated = not token
     if generated and quiet and ready_file is None:

@@ -292,7 +292,20 @@ def policy_identity(
     spec: str, checkpoint: str | None, args: Mapping[str, Any] | None
 ) -> dict[str, Any]:
     """What identifies a local policy in run files: spec, args, checkpoint (path and content
-    digest) and code identity."""
+    digest) and code identity (a LeRobot policy: its directory, and the versions of LeRobot
+    and torch in the runtime that serves it)."""
+    if spec.startswith("lerobot:"):
+        from evalharness.policies.lerobot import lerobot_versions
+        from evalharness.policies.lerobot_dir import parse_lerobot
+
+        directory = str(parse_lerobot(spec))
+        return {
+            "spec": spec,
+            "args": {},
+            "checkpoint": directory,
+            "checkpoint_digest": checkpoint_digest(directory),
+            "code": {"lerobot": lerobot_versions()},
+        }
     return {
         "spec": spec,
         "args": dict(args or {}),
@@ -323,6 +336,15 @@ def build_policy(
         from evalharness.service.client import REPLY_TIMEOUT, RemotePolicy
 
         return RemotePolicy(spec, token, connect_wait, reply_timeout or REPLY_TIMEOUT)
+    if spec.startswith("lerobot:"):
+        if checkpoint is not None or args:
+            raise EvalHarnessError(
+                "a LeRobot policy is its directory (lerobot:DIR): it takes no --checkpoint and"
+                " no --policy-arg"
+            )
+        from evalharness.policies.lerobot import LeRobotPolicy
+
+        return LeRobotPolicy(spec)
     if spec.startswith("openpi:"):
         from evalharness.policies.openpi import OpenPIPolicy
 

@@ -1,7 +1,8 @@
 """Runtimes: separate Python environments for suites whose packages conflict with ours.
 
 LIBERO needs robosuite 1.4 while the robosuite suite needs 1.5, so LIBERO's trials run in worker
-processes of another interpreter: a venv that ``evalharness runtime install libero`` creates,
+processes of another interpreter (a simulator runtime; LeRobot's, `runtime.lerobot`, is a policy
+runtime: the policy service runs there): a venv that ``evalharness runtime install libero`` creates,
 with pinned packages. Only the workers run there (the simulator, and our own worker code loaded
 from this package's directory, so both sides run the same evalharness); the CLI, the policy
 (served to the workers by the policy service), the run file and the statistics stay in the main
@@ -19,11 +20,11 @@ from __future__ import annotations
 from collections.abc import Callable
 
 from evalharness.errors import EvalHarnessError, did_you_mean
-from evalharness.runtime import libero
+from evalharness.runtime import lerobot, libero
 from evalharness.runtime.base import MARKER, Runtime, RuntimeSpec, runtimes_root
 from evalharness.runtime.base import install as install_runtime
 
-RUNTIMES: dict[str, RuntimeSpec] = {"libero": libero.RECIPE}
+RUNTIMES: dict[str, RuntimeSpec] = {"libero": libero.RECIPE, "lerobot": lerobot.RECIPE}
 
 __all__ = ["MARKER", "RUNTIMES", "Runtime", "RuntimeSpec", "get_runtime", "install"]
 

@@ -165,3 +165,44 @@ def install(runtime: Runtime, force: bool = False, say: Callable[[str], None] = 
     (runtime.path / MARKER).write_text(json.dumps(marker, indent=1) + "\n")
     say(f"runtime {name} is installed at {runtime.path}")
     return runtime
+
+
+# `evalharness ...` in a runtime's interpreter, from this package's own directory (both sides
+# run the same evalharness; the runtime holds only its dependencies)
+CLI_BOOT = """\
+import importlib.util, sys
+package = sys.argv.pop(1)
+spec = importlib.util.spec_from_file_location(
+    "evalharness", package + "/__init__.py", submodule_search_locations=[package]
+)
+module = importlib.util.module_from_spec(spec)
+sys.modules["evalharness"] = module
+spec.loader.exec_module(module)
+sys.argv[0] = "evalharness"
+from evalharness.cli import main
+main()
+"""
+
+
+def cli_command(runtime: Runtime, args: list[str]) -> list[str]:
+    """The command line of `evalharness ARGS` run by the runtime's interpreter."""
+    import evalharness
+
+    package = str(Path(evalharness.__file__).resolve().parent)
+    return [str(runtime.python), "-I", "-c", CLI_BOOT, package, *args]
+
+
+MODULE_BOOT = CLI_BOOT.replace(
+    'sys.argv[0] = "evalharness"\nfrom evalharness.cli import main\nmain()\n',
+    'module, _, function = sys.argv.pop(1).partition(":")\n'
+    "getattr(importlib.import_module(module), function)(sys.argv[1:])\n",
+)
+
+
+def module_command(runtime: Runtime, entry: str, args: list[str]) -> list[str]:
+    """The command line of `module:function(args)` in the runtime's interpreter (this package
+    loaded from its own directory, as `cli_command`)."""
+    import evalharness
+
+    package = str(Path(evalharness.__file__).resolve().parent)
+    return [str(runtime.python), "-I", "-c", MODULE_BOOT, package, entry, *args]

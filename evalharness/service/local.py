@@ -133,17 +133,25 @@ def start_local_service(
     max_batch: int,
     max_wait_ms: float,
     instances: int = 1,
+    runtime: Any = None,
 ) -> LocalService:
     """Start the policy process on a socket bound here and return at once (its address is
     known, so the simulator workers start meanwhile and connect when it listens); `wait_ready`
-    then waits for it, or raises EvalHarnessError with the process's own error line."""
+    then waits for it, or raises EvalHarnessError with the process's own error line.
+    `runtime`: a policy runtime (`evalharness.runtime.Runtime`) whose interpreter serves the
+    policy (a LeRobot policy), else this one."""
     token = secrets.token_urlsafe(32)
     listener = socket.socket()
     listener.bind(("127.0.0.1", 0))  # held from now on: the service serves on this very socket
     port = int(listener.getsockname()[1])
     workdir = Path(tempfile.mkdtemp(prefix="evalharness-service-"))
     ready, log = workdir / "ready.json", workdir / "service.log"
-    command = [sys.executable, "-m", "evalharness", "serve", "--policy", policy]
+    if runtime is not None:
+        from evalharness.runtime.base import cli_command
+
+        command = cli_command(runtime, ["serve", "--policy", policy])
+    else:
+        command = [sys.executable, "-m", "evalharness", "serve", "--policy", policy]
     if checkpoint is not None:
         command += ["--checkpoint", checkpoint]
     for key, value in args.items():
@@ -165,7 +173,7 @@ def start_local_service(
     ]
     if os.environ.get(STATS_ENV):  # benchmarks: the batching statistics, written at the end
         command += ["--stats-file", os.environ[STATS_ENV]]
-    env = {**os.environ, TOKEN_ENV: token}
+    env = {**(runtime.environ() if runtime is not None else os.environ), TOKEN_ENV: token}
     try:
         with open(log, "wb") as err:
             process = subprocess.Popen(

@@ -13,6 +13,13 @@ Observations are the 39-d goal-observable vector of the MT benchmarks. With the 
 gives them upside down and the adapter flips them), rendered offscreen (``MUJOCO_GL``, default
 egl) after the reset and after every step, without shadows, reflections and multisampling (on a
 CPU they cost 10x the rest of the frame).
+
+``image_convention = "lerobot"`` renders as LeRobot's Meta-World env (lerobot 0.4.4,
+``lerobot/envs/metaworld.py``) for LeRobot policies: the ``corner2`` camera moved to
+(0.75, 0.075, 0.7) (``model.cam_pos[2]``, as LeRobot sets it), rendered by Meta-World's own
+``env.render()`` (gymnasium's MuJoCo renderer, full quality: shadows, reflections,
+multisampling) at ``camera_size`` and rotated by 180 degrees (``np.flip(image, (0, 1))``), the
+only camera (``cameras = ["corner2"]``). The default, ``"upright"``, is the convention above.
 """
 
 from __future__ import annotations
@@ -47,7 +54,9 @@ _NO_GRASP = {
     "window-close-v3",
     "window-open-v3",
 }
-OPTIONS = {"goal_observable", "camera_obs", "cameras", "camera_size"}
+OPTIONS = {"goal_observable", "camera_obs", "cameras", "camera_size", "image_convention"}
+CONVENTIONS = ("upright", "lerobot")
+LEROBOT_CAMERA_POS = (0.75, 0.075, 0.7)  # lerobot/envs/metaworld.py, MetaworldEnv._make_envs_task
 CAMERAS = ("corner", "corner2", "corner3", "corner4", "topview", "behindGripper", "gripperPOV")
 
 
@@ -78,9 +87,26 @@ def camera_options(options: Mapping[str, Any]) -> tuple[bool, list[str], int]:
     return camera_obs, cameras, size
 
 
+def image_convention(options: Mapping[str, Any]) -> str:
+    """'upright' (default) or 'lerobot' (LeRobot's Meta-World env: corner2 only)."""
+    convention = options.get("image_convention", "upright")
+    if convention not in CONVENTIONS:
+        raise EvalHarnessError(
+            f"metaworld: image_convention must be one of {', '.join(CONVENTIONS)},"
+            f" got {convention!r}"
+        )
+    if convention == "lerobot" and options.get("cameras", ["corner"]) != ["corner2"]:
+        raise EvalHarnessError(
+            'metaworld: image_convention = "lerobot" renders LeRobot\'s one camera:'
+            ' set cameras = ["corner2"]'
+        )
+    return str(convention)
+
+
 def check_option_values(options: Mapping[str, Any]) -> None:
     """Refuse bad camera settings before any trial runs (`ResolvedSuite.check_options`)."""
     camera_options(options)
+    image_convention(options)
 
 
 class MetaWorldTaskEnv:
@@ -93,9 +119,17 @@ class MetaWorldTaskEnv:
                 f"metaworld: unknown option(s) {sorted(unknown)}; options are {sorted(OPTIONS)}"
             )
         self.camera_obs, self.cameras, self.camera_size = camera_options(options)
+        self.convention = image_convention(options)
         self.render = self.camera_obs and render  # only for a policy that reads images
         self.task = task
-        self._env = ALL_V3_ENVIRONMENTS[task]()
+        if self.convention == "lerobot":  # Meta-World's own renderer, as LeRobot's env
+            size = self.camera_size
+            self._env = ALL_V3_ENVIRONMENTS[task](
+                render_mode="rgb_array", camera_name="corner2", width=size, height=size
+            )
+            self._env.model.cam_pos[2] = LEROBOT_CAMERA_POS
+        else:
+            self._env = ALL_V3_ENVIRONMENTS[task]()
         self._renderer: Any = None
         self._env._partially_observable = not bool(options.get("goal_observable", True))
         try:  # recompute the observation space after changing observability
@@ -125,13 +159,22 @@ class MetaWorldTaskEnv:
         obs, _ = env.reset()
         env._freeze_rand_vec = True
         self._info = {}
+        if self.render:
+            # Meta-World moves its goal marker (a site) after the reset's last kinematics
+            # pass: without this, the first frame shows the goal of the env's previous trial,
+            # and an image policy's first action would depend on which trial ran before
+            import mujoco
+
+            mujoco.mj_forward(env.model, env.data)
         return self._observe(obs)
 
     def _observe(self, state: np.ndarray) -> Any:
         if not self.camera_obs:
             return state
         obs: dict[str, Any] = {"state": state}
-        if self.render:
+        if self.render and self.convention == "lerobot":
+            obs["corner2_image"] = np.ascontiguousarray(np.flip(self._env.render(), (0, 1)))
+        elif self.render:
             if self._renderer is None:
                 self._renderer = self._make_renderer()
             for camera in self.cameras:
