@@ -326,12 +326,13 @@ def _runtime_of(cfg: RunConfig) -> Any:
     return get_runtime(name).require(f"the {cfg.scenario.adapter} suite")
 
 
-def lerobot_spec(cfg: RunConfig) -> RunConfig:
+def lerobot_spec(cfg: RunConfig, strict: bool = True) -> RunConfig:
     """`--policy lerobot --checkpoint DIR` (what `sweep --checkpoints` gives each epoch) is
-    `--policy lerobot:DIR`: a LeRobot policy's checkpoint is its directory."""
+    `--policy lerobot:DIR`: a LeRobot policy's checkpoint is its directory. `strict`: refuse
+    `--policy lerobot` without one (a sweep's options are checked before its checkpoints)."""
     if cfg.policy in ("lerobot", "lerobot:") and cfg.checkpoint is not None:
         return replace(cfg, policy=f"lerobot:{cfg.checkpoint}", checkpoint=None)
-    if cfg.policy in ("lerobot", "lerobot:"):
+    if cfg.policy in ("lerobot", "lerobot:") and strict:
         raise EvalHarnessError(
             "--policy lerobot needs the policy's directory: lerobot:DIR (or --checkpoint DIR)"
         )
@@ -375,7 +376,7 @@ def _reads_images(policy: str, args: Mapping[str, Any] | None = None) -> bool:
 def check_ignored_options(cfg: RunConfig) -> None:
     """Refuse an option that would do nothing in this run, rather than silently run otherwise
     than the user asked (say, locally when a cluster address was given)."""
-    cfg = lerobot_spec(cfg)
+    cfg = lerobot_spec(cfg, strict=False)
     defaults = RunConfig(cfg.policy, cfg.scenario, cfg.out)
     remote = cfg.policy.startswith(("remote:", "openpi:"))
     served = (

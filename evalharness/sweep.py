@@ -60,10 +60,16 @@ def select_best(rates: Sequence[float]) -> int:
 
 
 def checkpoint_paths(template: str, epochs: Sequence[int]) -> dict[int, str]:
-    """Expand the template ({epoch}) for every epoch; refuse if any file is missing."""
-    if "{epoch}" not in template:
+    """Expand the template ({epoch}, or with a format: {epoch:06d} as lerobot-train names its
+    checkpoint directories) for every epoch; refuse if any file is missing."""
+    import re
+
+    if not re.search(r"\{epoch(:[^{}]*)?\}", template):
         raise EvalHarnessError(f"--checkpoints must contain {{epoch}}, got {template!r}")
-    paths = {e: template.format(epoch=e) for e in epochs}
+    try:
+        paths = {e: template.format(epoch=e) for e in epochs}
+    except (ValueError, KeyError, IndexError) as exc:
+        raise EvalHarnessError(f"--checkpoints {template!r}: {exc}") from None
     missing = [p for p in paths.values() if not Path(p).exists()]
     if missing:
         raise EvalHarnessError(f"{len(missing)} checkpoint(s) missing: {', '.join(missing)}")

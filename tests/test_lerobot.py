@@ -458,3 +458,28 @@ def test_the_first_frame_does_not_depend_on_the_previous_trial():
     finally:
         fresh.close()
         used.close()
+
+
+def test_sweep_and_variance_take_lerobot_policies(lerobot, cli, tmp_path):
+    """`sweep --policy lerobot --checkpoints '.../{epoch:06d}/pretrained_model'` scans
+    lerobot-train's checkpoint directories (each run file records lerobot:DIR); `variance`
+    takes `--policy lerobot:DIR`."""
+    suite = str(lerobot["work"] / "eval.toml")
+    template = str(lerobot["last"]).replace(f"{STEPS:06d}", "{epoch:06d}")
+    sweep = cli("sweep", "--policy", "lerobot", "--checkpoints", template, "--epochs",
+                f"10,{STEPS}", "--suite", suite, "--tasks", "reach-v3", "--episodes", "1",
+                "--workers", "2", "--out-dir", "sweep", "--quiet", cwd=tmp_path)  # fmt: skip
+    assert sweep.returncode == 0, sweep.stderr
+    specs = sorted(read_run(p).info["policy"]["spec"] for p in (tmp_path / "sweep").glob("*.mcap"))
+    assert f"lerobot:{lerobot['first']}" in specs and f"lerobot:{lerobot['last']}" in specs
+    report = json.loads((tmp_path / "sweep" / "sweep.json").read_text())
+    assert [p["epoch"] for p in report["epochs"]] == [10, STEPS]
+    variance = cli("variance", "--policy", f"lerobot:{lerobot['last']}", "--suite", suite,
+                   "--tasks", "reach-v3", "--episodes", "1", "--trials-per-episode", "2",
+                   "--repeats", "2", "--workers", "2", "--out-dir", "var", "--quiet",
+                   cwd=tmp_path)  # fmt: skip
+    assert variance.returncode == 0, variance.stderr
+    runs = list((tmp_path / "var").glob("*.mcap"))
+    assert len(runs) == 2 and all(
+        read_run(p).info["policy"]["spec"] == f"lerobot:{lerobot['last']}" for p in runs
+    )

@@ -65,14 +65,18 @@ def main() -> None:
     timings: dict[str, float] = {}
 
     t = time.perf_counter()
-    evalharness("run", "--policy", "plugin:oracle", "--suite", "metaworld-lerobot", "--tasks",
+    reuse = (work / "ds" / "meta" / "info.json").exists()  # --work of an earlier run: kept
+    if not reuse:
+        evalharness("run", "--policy", "plugin:oracle", "--suite", "metaworld-lerobot", "--tasks",
                 tasks, "--episodes", str(args.demos), "--trials", "1", "--seed", "1",
                 "-o", "demos.mcap", "--force", "--quiet", cwd=work)  # fmt: skip
-    evalharness("export", "demos.mcap", "--lerobot", "ds", "--successes", "--force", cwd=work)
-    timings["demonstrations + export"] = time.perf_counter() - t
+        evalharness("export", "demos.mcap", "--lerobot", "ds", "--successes", "--force", cwd=work)
+        timings["demonstrations + export"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    lerobot("lerobot-train", "--dataset.repo_id=evalharness/ds", f"--dataset.root={work / 'ds'}",
+    policy = work / "train" / "checkpoints" / "last" / "pretrained_model"
+    if not policy.exists():
+        lerobot("lerobot-train", "--dataset.repo_id=evalharness/ds", f"--dataset.root={work / 'ds'}",
             "--dataset.video_backend=pyav", "--policy.type=diffusion", "--policy.device=cpu",
             "--policy.push_to_hub=false", "--policy.resize_shape=[96,96]",
             "--policy.down_dims=[64,128,256]", "--policy.num_inference_steps=10",
@@ -80,8 +84,7 @@ def main() -> None:
             f"--steps={args.steps}", f"--save_freq={args.steps}", "--batch_size=16",
             "--eval_freq=0", "--num_workers=1", "--wandb.enable=false", "--seed=1",
             cwd=work)  # fmt: skip
-    timings["lerobot-train"] = time.perf_counter() - t
-    policy = work / "train" / "checkpoints" / "last" / "pretrained_model"
+        timings["lerobot-train"] = time.perf_counter() - t
 
     t = time.perf_counter()
     lerobot("lerobot-eval", f"--policy.path={policy}", "--policy.device=cpu",
