@@ -1196,3 +1196,90 @@ def test_a_run_of_mostly_errors_exits_3_and_the_table_says_what_it_counted(tmp_p
     assert tolerant.returncode == 0, tolerant.stderr
     one = cli("run", "--policy", f"{FAULTS}:Raise", *SMOKE, "-o", str(tmp_path / "one.mcap"))
     assert one.returncode == 0 and "1 of the 8 trials ended in error" in one.stdout
+
+
+def _every_command():
+    """(name, click command) of every subcommand, nested ones included, and evalharness-train."""
+    import click
+
+    from evalharness.cli import _COMMANDS, cli
+    from evalharness.cli.train import train
+
+    ctx = click.Context(cli)
+    found = [("evalharness-train", train)]
+
+    def walk(cmd, name):
+        if isinstance(cmd, click.Group):
+            found.append((name, cmd))
+            for sub in cmd.list_commands(ctx):
+                walk(cmd.get_command(ctx, sub), f"{name} {sub}")
+        else:
+            found.append((name, cmd))
+
+    for name in _COMMANDS:
+        walk(cli.get_command(ctx, name), name)
+    return found
+
+
+def test_every_option_of_every_command_has_help():
+    """`--help` explains every option a command takes (an option without help is a guess)."""
+    import click
+
+    bare = [
+        (name, param.opts[-1])
+        for name, cmd in _every_command()
+        for param in cmd.params
+        if isinstance(param, click.Option) and not param.hidden and not (param.help or "").strip()
+    ]
+    assert bare == []
+
+
+def test_exit_code_epilogs_say_what_the_command_does():
+    """Each command's epilog describes its own exit codes: no resume hint where there is no
+    --resume, no run file where the command writes none."""
+    for name, cmd in _every_command():
+        epilog = cmd.epilog or ""
+        assert "Exit codes:" in epilog, name
+        names = {opt for param in cmd.params for opt in getattr(param, "opts", [])}
+        if "--resume" not in names and not name.startswith(("sweep", "variance")):
+            assert "--resume" not in epilog and "resume command" not in epilog, name
+        if name.split()[0] in ("serve", "evalharness-train", "plan", "compare", "gate"):
+            assert "run file" not in epilog, name
+    assert "--margin" in dict(_every_command())["gate"].epilog  # an inconclusive gate fails
+
+
+def test_one_vocabulary_for_outputs_json_and_debug(tmp_path, cli):
+    """A file a command writes is -o/--output, a directory --out-dir, JSON output --json, in
+    every command (the old spellings --out still work, unlisted); --debug works anywhere."""
+    import click
+
+    from evalharness.cli.options import AliasedOption
+
+    for name, cmd in _every_command():
+        for param in cmd.params:
+            if not isinstance(param, click.Option) or param.hidden:
+                continue
+            hidden = param.hidden_aliases if isinstance(param, AliasedOption) else ()
+            shown = [o for o in param.opts if o not in hidden]
+            if any(o.startswith("--out") for o in shown):
+                assert shown in (["-o", "--output"], ["--out-dir"]), (name, shown)
+            assert "--format" not in shown or name == "compare", (name, shown)
+    commands = dict(_every_command())
+    for name in ("inspect", "plan", "correlate", "compare", "gate"):
+        assert any("--json" in p.opts for p in commands[name].params), name
+    good = synthetic(tmp_path / "a.mcap")
+    as_json = cli("compare", str(good), str(good), "--json")
+    assert as_json.returncode == 0, as_json.stderr
+    assert json.loads(as_json.stdout)["comparisons"][0]["pooled"]["b"] == 0
+    gate = cli("gate", str(good), str(good), "--json", "--allow-inconclusive")
+    verdict = json.loads(gate.stdout)
+    assert verdict["verdict"] == "INCONCLUSIVE" and verdict["passed"] is True
+    assert gate.returncode == 0 and {c["name"] for c in verdict["checks"]} >= {"pooled", "margin"}
+    strict = cli("gate", str(good), str(good), "--json")
+    assert strict.returncode == 1 and json.loads(strict.stdout)["passed"] is False
+    for args in (["--debug", "inspect", "missing.mcap"], ["inspect", "missing.mcap", "--debug"]):
+        res = cli(*args, cwd=tmp_path)
+        assert res.returncode == 2 and "Traceback" in res.stderr, args
+    for spelling in ("--out", "--output", "-o"):  # parsed; the synthetic run's policy is not here
+        res = cli("replay", str(good), "--all", spelling, str(tmp_path / "r.mcap"))
+        assert "No such option" not in res.stderr and "plugin 'test'" in res.stderr, res.stderr

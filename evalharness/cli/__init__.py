@@ -40,9 +40,11 @@ _MEANINGS = {
 }
 
 
-def exit_codes(*codes: int) -> str:
-    """The exit-code epilog of a command that can return `codes` (70 is always possible)."""
-    lines = [f"  {code:<3} {_MEANINGS[code]}" for code in (*codes, INTERNAL_ERROR)]
+def exit_codes(*codes: int, meaning: dict[int, str] | None = None) -> str:
+    """The exit-code epilog of a command that can return `codes` (70 is always possible);
+    `meaning`: what a code means for this command, where that differs from `run`'s."""
+    said = {**_MEANINGS, **(meaning or {})}
+    lines = [f"  {code:<3} {said[code]}" for code in (*codes, INTERNAL_ERROR)]
     return "\b\nExit codes:\n" + "\n".join(lines) + "\n"
 
 
@@ -130,8 +132,20 @@ def _raise_interrupt(signum: int, frame: object) -> None:
     raise KeyboardInterrupt
 
 
+def debug_anywhere(argv: Sequence[str]) -> list[str]:
+    """`--debug` after the subcommand (`evalharness run ... --debug`) means what it means
+    before it: it is moved to the front (up to a `--`, after which nothing is an option)."""
+    argv = list(argv)
+    cut = argv.index("--") if "--" in argv else len(argv)
+    if "--debug" not in argv[:cut]:
+        return argv
+    return ["--debug", *(a for a in argv[:cut] if a != "--debug"), *argv[cut:]]
+
+
 def run_guarded(command: click.Command, argv: Sequence[str], prog_name: str) -> int:
     """Run a click command and turn every outcome into (message on stderr, exit code)."""
+    if command is cli:
+        argv = debug_anywhere(argv)
     try:
         previous = signal.signal(signal.SIGTERM, _raise_interrupt)
     except ValueError:  # not the main thread (an embedding application): leave it alone

@@ -20,6 +20,8 @@ from evalharness.cli.options import pairing_options
     type=click.Choice(["table", "md", "latex", "csv", "json", "html"]),
     default="table",
     show_default=True,
+    help="Output format: a text table, Markdown, LaTeX, CSV, JSON, or a standalone HTML page of"
+    " the same tables (`report` writes the full report page).",
 )
 @click.option(
     "-o",
@@ -28,6 +30,7 @@ from evalharness.cli.options import pairing_options
     default=None,
     help="Write the report to this file instead of stdout (its directory is created).",
 )
+@click.option("--json", "as_json", is_flag=True, help="Print the report as JSON (--format json).")
 def compare(
     baseline: Path,
     others: tuple[Path, ...],
@@ -40,6 +43,7 @@ def compare(
     labels: tuple[str, ...],
     fmt: str,
     output: Path | None,
+    as_json: bool,
 ) -> None:
     """Compare runs trial by trial against BASELINE: per task and pooled McNemar tests with
     their method, success rates with Wilson intervals, the paired difference with Tango's
@@ -50,7 +54,14 @@ def compare(
     """
     import importlib
 
+    from evalharness.errors import EvalHarnessError
     from evalharness.record.reader import read_runs
+
+    if as_json:
+        source = click.get_current_context().get_parameter_source("fmt")
+        if fmt != "json" and source is not None and source.name != "DEFAULT":
+            raise EvalHarnessError(f"--json is --format json; it cannot go with --format {fmt}")
+        fmt = "json"
 
     def load_statistics() -> None:  # while the files are read
         importlib.import_module("evalharness.compare")

@@ -8,6 +8,7 @@ from pathlib import Path
 import click
 
 from evalharness.cli import exit_codes
+from evalharness.cli.options import PROBABILITY
 
 
 @click.command(epilog=exit_codes(0, 2))
@@ -20,7 +21,13 @@ from evalharness.cli import exit_codes
     show_default=True,
     help="The unit: an episode (the metric's mean, the success rate) or a trial.",
 )
-@click.option("--confidence", type=float, default=0.95, show_default=True)
+@click.option(
+    "--confidence",
+    type=PROBABILITY,
+    default=0.95,
+    show_default=True,
+    help="Confidence level of the correlation intervals.",
+)
 @click.option(
     "--plot",
     type=click.Path(dir_okay=False, path_type=Path),

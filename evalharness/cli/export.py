@@ -12,7 +12,16 @@ import click
 from evalharness.cli import exit_codes
 
 
-@click.command(epilog=exit_codes(0, 2, 4))
+@click.command(
+    epilog=exit_codes(
+        0,
+        2,
+        4,
+        meaning={
+            4: "a re-executed trial did not reproduce its recorded outcome (nothing is written)"
+        },
+    )
+)
 @click.argument("run_file", type=click.Path(dir_okay=False, path_type=Path), metavar="RUN.mcap")
 @click.option(
     "--lerobot",

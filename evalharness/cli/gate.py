@@ -92,6 +92,13 @@ from evalharness.cli.options import FiniteFloatRange, gate_pairing_options
     metavar="FILE",
     help="Write a JUnit XML report here.",
 )
+@click.option(
+    "--json",
+    "as_json",
+    is_flag=True,
+    help="Print the verdict as JSON (verdict, passed, checks with their reasons, warnings)"
+    " instead of text; the exit code is the same.",
+)
 def gate(
     runs: tuple[Path, ...],
     baseline_opt: Path | None,
@@ -112,6 +119,7 @@ def gate(
     margin: float,
     allow_inconclusive: bool,
     junit: Path | None,
+    as_json: bool,
 ) -> int:
     """Pass or fail a CANDIDATE run against a BASELINE run on paired trials: an
     infrastructure check (error/timeout trials), the pooled regression check (one-sided McNemar
@@ -169,6 +177,28 @@ def gate(
         text += "".join(f"> **Warning:** {w}\n>\n" for w in decision.warnings)
         text += ("\n" if decision.warnings else "") + render_markdown(report)
         write_text(Path(summary_path), text, append=True, what="$GITHUB_STEP_SUMMARY")
+    if as_json:
+        import json
+
+        payload = {
+            "verdict": decision.verdict,
+            "passed": decision.passed,
+            "summary": decision.summary,
+            "require": decision.require,
+            "alpha": decision.alpha,
+            "checks": [
+                {
+                    "name": c.name,
+                    "passed": c.passed,
+                    "inconclusive": c.inconclusive,
+                    "reason": c.reason,
+                }
+                for c in decision.checks
+            ],
+            "warnings": list(decision.warnings),
+        }
+        click.echo(json.dumps(payload, indent=2))
+        return 0 if decision.passed else 1
     click.echo(decision.summary)
     for check in decision.checks:
         mark = "INCONCLUSIVE" if check.inconclusive else "ok  " if check.passed else "FAIL"

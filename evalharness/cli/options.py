@@ -1,6 +1,7 @@
 """Options shared by several commands: one name for one idea across the command line.
 
-`-o/--output` names a file a command writes, `--out-dir` a directory; `--policy`,
+`-o/--output` names a file a command writes, `--out-dir` a directory, `--json` prints the
+result as JSON, `--debug` (anywhere on the line) shows tracebacks; `--policy`,
 `--policy-arg`, `--suite`, `--tasks`, `--episodes`, `--seed` mean the same in `run`, `sweep` and
 `variance`, and so do the execution options (`--workers`, `--trial-timeout`, `--max-errors`,
 `--quiet`, `--force`). Numeric options are range-checked by click, with the option's name in
@@ -34,6 +35,23 @@ class FiniteFloatRange(click.FloatRange):
 PROBABILITY = FiniteFloatRange(0, 1, min_open=True, max_open=True)
 
 
+class AliasedOption(click.Option):
+    """An option that still accepts old spellings (`hidden_aliases`), left out of --help: one
+    name per idea on screen, and yesterday's scripts keep working."""
+
+    def __init__(self, *args: Any, hidden_aliases: tuple[str, ...] = (), **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.hidden_aliases = tuple(hidden_aliases)
+
+    def get_help_record(self, ctx: click.Context) -> tuple[str, str] | None:
+        shown = self.opts
+        self.opts = [o for o in shown if o not in self.hidden_aliases]
+        try:
+            return super().get_help_record(ctx)
+        finally:
+            self.opts = shown
+
+
 def _stack(decorators: list[Decorator]) -> Decorator:
     def apply(func: Callable[..., Any]) -> Callable[..., Any]:
         for decorator in reversed(decorators):
@@ -59,12 +77,16 @@ def _policy_options(spec_help: str) -> Decorator:
 
 
 policy_options = _policy_options(
-    "plugin:NAME, package.module:attr, path/file.py:attr, remote:HOST:PORT (a policy"
-    " `evalharness serve` serves; token from $EVALHARNESS_TOKEN), or openpi:HOST:PORT (an"
-    " openpi policy server; --policy-arg preset=libero|raw)."
+    "plugin:NAME, package.module:attr, path/file.py:attr, lerobot:DIR (a saved LeRobot"
+    " policy, served from the LeRobot runtime), remote:HOST:PORT (a policy `evalharness serve`"
+    " serves; token from $EVALHARNESS_TOKEN), or openpi:HOST:PORT (an openpi policy server;"
+    " --policy-arg preset=libero|raw)."
 )
 # `serve`: the policy it builds (never a remote: one)
-local_policy_options = _policy_options("plugin:NAME, package.module:attr or path/file.py:attr.")
+local_policy_options = _policy_options(
+    "plugin:NAME, package.module:attr, path/file.py:attr, or lerobot:DIR (a saved LeRobot"
+    " policy: served from the LeRobot runtime's interpreter)."
+)
 
 suite_options = _stack(
     [
@@ -204,7 +226,14 @@ service_options = _stack(
 def _pairing(errors_default: str) -> Decorator:
     return _stack(
         [
-            click.option("--alpha", type=PROBABILITY, default=0.05, show_default=True),
+            click.option(
+                "--alpha",
+                type=PROBABILITY,
+                default=0.05,
+                show_default=True,
+                help="Level of the tests (a p value below it is significant; Holm's adjusted"
+                " p values across tasks are compared with it).",
+            ),
             click.option(
                 "--method",
                 type=click.Choice(METHODS),

@@ -43,11 +43,34 @@ def _rates(value: str | None) -> tuple[float, float] | None:
     default=None,
     help="With --rates: P(the two disagree on a trial) (default: independent trials).",
 )
-@click.option("--alpha", type=PROBABILITY, default=0.05, show_default=True)
-@click.option("--power", type=PROBABILITY, default=0.8, show_default=True)
-@click.option("--method", type=click.Choice(METHODS), default="auto", show_default=True)
+@click.option(
+    "--alpha",
+    type=PROBABILITY,
+    default=0.05,
+    show_default=True,
+    help="Level of the test the plan is for.",
+)
+@click.option(
+    "--power",
+    type=PROBABILITY,
+    default=0.8,
+    show_default=True,
+    help="Probability of a significant result under the planned effect.",
+)
+@click.option(
+    "--method",
+    type=click.Choice(METHODS),
+    default="auto",
+    show_default=True,
+    help="The McNemar variant whose exact power is computed (as compare's --method).",
+)
 @click.option("--scenes", type=click.IntRange(min=1), default=None, help="Scenes of the design.")
-@click.option("--trials-per-scene", type=click.IntRange(min=1), default=None)
+@click.option(
+    "--trials-per-scene",
+    type=click.IntRange(min=1),
+    default=None,
+    help="Trials per scene of the design (with --scenes).",
+)
 @click.option(
     "--dispersion",
     type=FiniteFloatRange(0, 1, max_open=True),
@@ -82,9 +105,23 @@ def _rates(value: str | None) -> tuple[float, float] | None:
     type=click.Choice(["scenes", "population", "both"]),
     default="both",
     show_default=True,
+    help="Whose power to simulate: McNemar's (these scenes), the cluster sign-flip test's (the"
+    " scene population), or both.",
 )
-@click.option("--sims", type=click.IntRange(min=100), default=2000, show_default=True)
-@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True)
+@click.option(
+    "--sims",
+    type=click.IntRange(min=100),
+    default=2000,
+    show_default=True,
+    help="Simulated studies per power estimate (its Monte Carlo error is printed).",
+)
+@click.option(
+    "--seed",
+    type=click.IntRange(min=0),
+    default=0,
+    show_default=True,
+    help="Seed of the simulations (the same seed, the same printed plan).",
+)
 @click.option(
     "--noise",
     type=click.Choice(["controlled", "not-controlled"]),

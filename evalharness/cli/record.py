@@ -28,7 +28,13 @@ class _RecordGroup(click.Group):
         return super().resolve_command(ctx, args)
 
 
-@click.group(cls=_RecordGroup, epilog=exit_codes(0, 2, 130))
+_RECORD_130 = {
+    130: "interrupted (Ctrl-C; every outcome entered is kept in the journal; the command that"
+    " continues the session is printed)"
+}
+
+
+@click.group(cls=_RecordGroup, epilog=exit_codes(0, 2, 130, meaning=_RECORD_130))
 def record() -> None:
     """Record real-robot trials: `record SCENARIO --policies A,B --out-dir DIR` (an operator
     session in the terminal) or `record import OUTCOMES.csv --suite SCENARIO --out-dir DIR`."""
@@ -52,7 +58,7 @@ def command_line() -> str:
     return "evalharness " + " ".join(shlex.quote(a) for a in sys.argv[1:])
 
 
-@record.command("session", epilog=exit_codes(0, 2, 130))
+@record.command("session", epilog=exit_codes(0, 2, 130, meaning=_RECORD_130))
 @click.argument("scenario_path", metavar="SCENARIO")
 @click.option("--policies", default=None, metavar="A,B[,C]", help="The policies compared.")
 @click.option(
@@ -299,7 +305,12 @@ class Session:
 @click.argument("csv_path", metavar="OUTCOMES.csv", type=click.Path(dir_okay=False, path_type=Path))
 @click.option("--suite", "scenario_path", required=True, metavar="SCENARIO", help="The scenario.")
 @click.option("--policies", default=None, metavar="A,B[,C]", help="The policies compared.")
-@click.option("--out-dir", required=True, type=click.Path(file_okay=False, path_type=Path))
+@click.option(
+    "--out-dir",
+    required=True,
+    type=click.Path(file_okay=False, path_type=Path),
+    help="Where the run files (one per policy) go.",
+)
 def import_cmd(csv_path: Path, scenario_path: str, policies: str | None, out_dir: Path) -> None:
     """Import outcomes collected elsewhere. Columns: policy, task, episode, trial, stages (the
     stages reached, separated by ';'), success (1/0, true/false, yes/no), status (ok, or

@@ -15,9 +15,23 @@ from typing import Any
 import click
 
 from evalharness.cli import exit_codes
+from evalharness.cli.options import AliasedOption
 
 
-@click.command(epilog=exit_codes(0, 2, 3, 4, 130))
+@click.command(
+    epilog=exit_codes(
+        0,
+        2,
+        3,
+        4,
+        130,
+        meaning={
+            3: "the policy service or the runtime's replay process died (the replay file holds"
+            " the trials replayed before)",
+            130: "interrupted (Ctrl-C / SIGTERM; the replay file holds the trials replayed so far)",
+        },
+    )
+)
 @click.argument("run_file", type=click.Path(dir_okay=False, path_type=Path), metavar="RUN.mcap")
 @click.option("--trial", "keys", multiple=True, metavar="KEY", help="A trial key (repeatable).")
 @click.option(
@@ -28,8 +42,11 @@ from evalharness.cli import exit_codes
 @click.option("--all", "every", is_flag=True, help="Every recorded trial.")
 @click.option(
     "-o",
+    "--output",
     "--out",
     "out",
+    cls=AliasedOption,
+    hidden_aliases=("--out",),
     required=True,
     type=click.Path(dir_okay=False, path_type=Path),
     metavar="REPLAY.mcap",

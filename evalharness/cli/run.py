@@ -12,6 +12,7 @@ import click
 from evalharness.cli import exit_codes
 from evalharness.cli.options import (
     PROBABILITY,
+    AliasedOption,
     execution_options,
     policy_options,
     service_options,
@@ -85,6 +86,8 @@ def make_config(
     "--output",
     "--out",
     "out",
+    cls=AliasedOption,
+    hidden_aliases=("--out",),
     type=click.Path(dir_okay=False, path_type=Path),
     default=None,
     help="Run file to write (default: runs/<suite>-<policy>[-<checkpoint>][-args<digest>]"

@@ -62,7 +62,13 @@ def _error_summaries(run_files: Iterable[Path]) -> None:
     metavar="TEMPLATE",
     help="Checkpoint path with {epoch}, e.g. ckpts/early_fusion/epoch_{epoch}.pt",
 )
-@click.option("--epochs", default="1,5,10,15,18,20,25,30,40,50,60,70,80,90,100", show_default=True)
+@click.option(
+    "--epochs",
+    default="1,5,10,15,18,20,25,30,40,50,60,70,80,90,100",
+    show_default=True,
+    help="The epochs to evaluate, comma-separated: each one's checkpoint is --checkpoints with"
+    " {epoch} replaced.",
+)
 @click.option(
     "--confirm-seed",
     type=click.IntRange(min=0),
@@ -147,13 +153,30 @@ def sweep(
 
 @click.command(epilog=exit_codes(0, 2, 3, 130))
 @policy_options
-@click.option("--checkpoint", default=None, metavar="PATH")
+@click.option(
+    "--checkpoint",
+    default=None,
+    metavar="PATH",
+    help="Checkpoint file or directory handed to the policy factory (every repeat uses it).",
+)
 @suite_options
 @execution_options
 @service_options
 @_out_dir
-@click.option("--trials-per-episode", default="10,20,30,40,50,100", show_default=True)
-@click.option("--repeats", type=click.IntRange(min=2), default=10, show_default=True)
+@click.option(
+    "--trials-per-episode",
+    default="10,20,30,40,50,100",
+    show_default=True,
+    help="The trial counts per episode to study, comma-separated (one row each).",
+)
+@click.option(
+    "--repeats",
+    type=click.IntRange(min=2),
+    default=10,
+    show_default=True,
+    help="Independent repeats of each evaluation (new noise seeds each; their spread is the"
+    " variance studied).",
+)
 @click.option(
     "--fixed-noise",
     is_flag=True,

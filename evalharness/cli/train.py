@@ -5,11 +5,11 @@ from __future__ import annotations
 import click
 
 from evalharness.cli import exit_codes
-from evalharness.cli.options import split_ints, split_tasks
+from evalharness.cli.options import AliasedOption, split_ints, split_tasks
 from evalharness.suites.metaworld import CAMERAS
 
 
-@click.command(epilog=exit_codes(0, 2, 130))
+@click.command(epilog=exit_codes(0, 2, 130, meaning={130: "interrupted (Ctrl-C / SIGTERM)"}))
 @click.option(
     "--policy",
     "variant",
@@ -22,6 +22,8 @@ from evalharness.suites.metaworld import CAMERAS
     "--out-dir",
     "--out",
     "out_dir",
+    cls=AliasedOption,
+    hidden_aliases=("--out",),
     default="ckpts",
     show_default=True,
     type=click.Path(file_okay=False),
