@@ -116,10 +116,12 @@ def default_out(
     checkpoint: str | None = None,
     policy_args: Mapping[str, Any] | None = None,
 ) -> Path:
-    """`runs/<suite>-<policy>[-<checkpoint>][-args<digest>]-seed<seed>.mcap`: two checkpoints
-    or two argument sets of one policy never share a default file. The checkpoint part is its
-    file stem and 8 hex digits of SHA-256 of its absolute path (`epoch_80-1a2b3c4d`); the
-    arguments part the first 8 hex digits of SHA-256 of their canonical JSON."""
+    """`runs/<suite>-<policy>[-<checkpoint>][-args<digest>]-seed<seed>[-<plan>].mcap`: two
+    checkpoints, argument sets or plan sizes of one policy never share a default file. The
+    checkpoint part is its file stem and 8 hex digits of SHA-256 of its absolute path
+    (`epoch_80-1a2b3c4d`); the arguments part the first 8 hex digits of SHA-256 of their
+    canonical JSON; the plan part the command line's overrides of the suite's plan:
+    `e<episodes>`, `t<trials>`, `<n>tasks<digest>` (`--tasks`: its count and 4 hex digits)."""
     parts = [scenario.name, _slug(policy.removeprefix("plugin:"))]
     if policy.startswith("lerobot:"):  # a policy directory: its name, as a checkpoint's
         directory = Path(policy.removeprefix("lerobot:"))
@@ -133,7 +135,16 @@ def default_out(
     if policy_args:
         blob = json.dumps(dict(policy_args), sort_keys=True, default=str)
         parts.append("args" + hashlib.sha256(blob.encode()).hexdigest()[:8])
-    return Path("runs") / ("-".join(parts) + f"-seed{scenario.seed}.mcap")
+    parts.append(f"seed{scenario.seed}")
+    over = scenario.overrides
+    if "episodes" in over:
+        parts.append(f"e{over['episodes']}")
+    if "trials" in over:
+        parts.append(f"t{over['trials']}")
+    if "tasks" in over:
+        tasks = ",".join(over["tasks"])
+        parts.append(f"{len(over['tasks'])}tasks{hashlib.sha256(tasks.encode()).hexdigest()[:4]}")
+    return Path("runs") / ("-".join(parts) + ".mcap")
 
 
 def check_output(out: Path, force: bool, resume: bool = False) -> None:
@@ -240,7 +251,7 @@ _RESUME_FIELDS = (
     ("checkpoint content", ("policy", "checkpoint_digest")),
     ("policy code", ("policy", "code")),
     ("suite", ("suite", "name")),
-    ("scenario (trial manifest)", ("suite", "manifest_digest")),
+    ("trial set", ("suite", "manifest_digest")),
     ("seed", ("seed",)),
     ("noise repeat", ("repeat",)),
     ("sequential design", ("sequential",)),
@@ -254,6 +265,20 @@ def _get(info: Mapping[str, Any], path: tuple[str, ...]) -> Any:
     return value
 
 
+def _describe_plan(old: Mapping[str, Any], new: Mapping[str, Any]) -> str:
+    """A changed trial set in words: the overrides that differ, and the trial counts."""
+    words = {"episodes": "episodes per task", "trials": "trials per episode", "tasks": "tasks"}
+    was, now = old.get("overrides") or {}, new.get("overrides") or {}
+    said = [
+        f"{words.get(k, k)} {was.get(k, 'as the suite')} -> {now.get(k, 'as the suite')}"
+        for k in dict.fromkeys([*was, *now])
+        if was.get(k) != now.get(k) and k != "seed"
+    ]
+    if old.get("n_trials") != new.get("n_trials"):
+        said.append(f"{old.get('n_trials')} -> {new.get('n_trials')} trials")
+    return ", ".join(said) or "the scenario file's trials changed"
+
+
 def _describe_difference(old: Any, new: Any) -> str:
     if isinstance(old, Mapping) and isinstance(new, Mapping):
         keys = [k for k in dict.fromkeys([*old, *new]) if old.get(k) != new.get(k)]
@@ -265,7 +290,12 @@ def settings_differences(old: Mapping[str, Any], new: Mapping[str, Any]) -> list
     """What differs between the run info of a file and of a new run (for --resume). The policy's
     code identity is compared when the file records one (files of evalharness 0.1 do not)."""
     return [
-        f"{label}: {_describe_difference(_get(old, path), _get(new, path))}"
+        f"{label}: "
+        + (
+            _describe_plan(old.get("suite") or {}, new.get("suite") or {})
+            if path == ("suite", "manifest_digest")
+            else _describe_difference(_get(old, path), _get(new, path))
+        )
         for label, path in _RESUME_FIELDS
         if _get(old, path) != _get(new, path)
         and not (label == "policy code" and _get(old, path) is None)

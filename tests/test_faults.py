@@ -81,7 +81,7 @@ def test_resume_refuses_other_settings_and_keeps_the_file(tmp_path, cli):
     for extra, what in (
         (["--policy-arg", "noise_std=0.1"], "policy args"),
         (["--seed", "3"], "seed"),
-        (["--trials", "2"], "scenario (trial manifest)"),
+        (["--trials", "2"], "trial set: trials per episode 1 -> 2, "),
     ):
         args = [*SLOW, "--out", str(out), "--episodes", "1", "--trials", "1", *extra, "--resume"]
         proc = cli(*args)

@@ -169,3 +169,28 @@ def test_listing_commands(cli):
     assert "plugin:testplugin_noise   ok" in proc.stdout
     proc = cli("suites")
     assert proc.returncode == 0 and "metaworld-mt10" in proc.stdout and "smoke" in proc.stdout
+
+
+def test_default_run_file_names_carry_the_plan_size():
+    """Two plan sizes of one policy on one suite never share a default run file (a second run
+    with --trials 2 would otherwise be refused as the first one's file)."""
+    from pathlib import Path
+
+    from evalharness.runner import default_out
+    from evalharness.scenarios import parse_scenario
+
+    root = Path(__file__).resolve().parents[1]
+    suite = parse_scenario((root / "scenarios" / "metaworld-mt10.toml").read_text(), "mt10")
+    names = {
+        default_out("plugin:oracle", suite),
+        default_out("plugin:oracle", suite.narrow(None, None, 1, None)),
+        default_out("plugin:oracle", suite.narrow(None, None, 2, None)),
+        default_out("plugin:oracle", suite.narrow(None, 2, 2, None)),
+        default_out("plugin:oracle", suite.narrow(["reach-v3"], 2, 2, None)),
+        default_out("plugin:oracle", suite.narrow(["push-v3"], 2, 2, None)),
+    }
+    assert len(names) == 6
+    assert default_out("plugin:oracle", suite) == Path("runs/metaworld-mt10-oracle-seed42.mcap")
+    assert default_out("plugin:oracle", suite.narrow(["reach-v3"], 2, 3, None)).name.startswith(
+        "metaworld-mt10-oracle-seed42-e2-t3-1tasks"
+    )

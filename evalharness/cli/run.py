@@ -91,7 +91,8 @@ def make_config(
     type=click.Path(dir_okay=False, path_type=Path),
     default=None,
     help="Run file to write (default: runs/<suite>-<policy>[-<checkpoint>][-args<digest>]"
-    "-seed<seed>.mcap).",
+    "-seed<seed>[-e<episodes>][-t<trials>][-<n>tasks<digest>].mcap: the overrides of the plan"
+    " are in the name).",
 )
 @click.option(
     "--sequential-against",
