@@ -215,6 +215,15 @@ def test_replay_with_cameras_writes_jpeg_frames(recorded, cli):
     assert schema == "foxglove.CompressedImage" and first["format"] == "jpeg"
     image = Image.open(io.BytesIO(base64.b64decode(first["data"])))
     assert image.format == "JPEG" and image.size == (32, 32)
+    shown = cli("inspect", str(out))  # what the file is: a replay, of which run, its channels
+    assert shown.returncode == 0, shown.stderr
+    assert shown.stdout.startswith(f"replay file: {out}")
+    assert f"replay of:  {run_file} (1 trials chosen; cameras corner)" in shown.stdout
+    assert "evalharness replay" in shown.stdout and "(the original run's)" in shown.stdout
+    assert (
+        f"/replay/camera/corner  (foxglove.CompressedImage, {steps + 1} messages)" in shown.stdout
+    )
+    assert "/replay/action  (evalharness.Values" in shown.stdout and "--resume" not in shown.stdout
     bad = cli(
         "replay", str(run_file), "--trial", key, "-o", str(tmp / "x.mcap"), "--cameras", "nope"
     )

@@ -79,15 +79,26 @@ def inspect_cmd(path: Path, as_json: bool, repair: Path | None, check: bool) -> 
         return
     info = run.info
     pol, suite = info["policy"], info["suite"]
+    replay = info.get("replay")
     hint = ""
     if run.damaged:
         hint = f" (`--repair OUT` writes a valid copy of the {len(run.records)} readable trials)"
     elif not run.complete:
         hint = " (every trial recoverable; `--repair OUT` writes a valid copy)"
+    elif run.missing and replay is not None:
+        hint = " (replay them again: the replay command below, with --force)"
     elif run.missing and run.sequential is None:
         hint = " (rerun the command with --resume to record the missing ones)"
+    head = [f"run file:   {path}"]
+    if replay is not None:
+        head = [
+            f"replay file: {path}",
+            f"replay of:  {replay['of']} ({replay['trials']} trials chosen"
+            + (f"; cameras {', '.join(replay['cameras'])})" if replay.get("cameras") else ")"),
+            f"replayed:   {replay.get('started_at', '?')}: {replay.get('command', '?')}",
+        ]
     lines = [
-        f"run file:   {path}",
+        *head,
         f"state:      {run.state()}{hint}",
         f"policy:     {pol['spec']} {json.dumps(pol['args']) if pol['args'] else ''}".rstrip(),
         f"checkpoint: {pol['checkpoint'] or '-'}"
@@ -102,8 +113,8 @@ def inspect_cmd(path: Path, as_json: bool, repair: Path | None, check: bool) -> 
         f"seed:       {info['seed']}",
         f"manifest:   {suite['manifest_digest']}",
         "versions:   " + ", ".join(f"{k} {v}" for k, v in info["versions"].items()),
-        f"command:    {info['command']}",
-        f"started:    {info['started_at']} on {info['host']}",
+        f"command:    {info['command']}" + (" (the original run's)" if replay else ""),
+        f"started:    {info['started_at']} on {info['host']}" + (" (the run)" if replay else ""),
     ]
     for e in run.execution:
         lines.append(
@@ -113,6 +124,8 @@ def inspect_cmd(path: Path, as_json: bool, repair: Path | None, check: bool) -> 
     for resume in info.get("resumes", []):
         retried = f", {resume['retried']} retried" if resume.get("retried") else ""
         lines.append(f"resumed:    {resume['started_at']}: {resume['recovered']} kept{retried}")
+    if replay is not None:
+        lines += _channel_lines(path)
     click.echo("\n".join(lines))
     if len(run.trials):
         click.echo()
@@ -120,6 +133,30 @@ def inspect_cmd(path: Path, as_json: bool, repair: Path | None, check: bool) -> 
         for line in format_error_groups(error_groups(run.records)):
             click.echo(line)
     _check(run, path, check)
+
+
+def _channel_lines(path: Path) -> list[str]:
+    """A replay file's per-step channels: topic, schema and message count (from the file's
+    summary; nothing when it has none: an interrupted file)."""
+    from mcap.reader import make_reader
+
+    try:
+        with open(path, "rb") as fh:
+            summary = make_reader(fh).get_summary()
+    except Exception:  # no summary section (not closed): the state line says so
+        return []
+    if summary is None or summary.statistics is None:
+        return []
+    counts = summary.statistics.channel_message_counts
+    rows = []
+    for cid, channel in sorted(summary.channels.items(), key=lambda kv: kv[1].topic):
+        if not channel.topic.startswith("/replay/"):
+            continue
+        schema = summary.schemas.get(channel.schema_id)
+        rows.append(
+            f"  {channel.topic}  ({schema.name if schema else '?'}, {counts.get(cid, 0)} messages)"
+        )
+    return ["channels:", *rows] if rows else []
 
 
 def _check(run: Any, path: Path, check: bool) -> None:
