@@ -397,3 +397,19 @@ def test_a_runtime_worker_exits_with_its_parent(runtime, tmp_path):
     else:
         child.kill()
         raise AssertionError("the runtime worker outlived its parent by 10 s")
+
+
+def test_runtime_install_says_what_it_fetches_and_how_long_each_step_took(tmp_path):
+    """`runtime install` prints what it fetches, a line per step with the elapsed time, and
+    the total (a real venv, a real pip install of one small package)."""
+    from evalharness.runtime.base import Runtime, RuntimeSpec, install
+
+    spec = RuntimeSpec("tiny", "a test runtime", ("six",), (), "1 MB", fetches="six, 11 KB")
+    said: list[str] = []
+    runtime = install(Runtime(spec, tmp_path / "tiny"), say=said.append)
+    assert runtime.status() == "installed"
+    assert said[0] == "runtime tiny: six, 11 KB"
+    assert re.fullmatch(r"\[\s+\d+ s\] creating .*tiny", said[1]), said
+    assert any(re.fullmatch(r"\[\s+\d+ s\] installing 1 packages and their dependencies: six", s)
+               for s in said), said  # fmt: skip
+    assert re.fullmatch(r"runtime tiny is installed at .*tiny \(\d+ s\)", said[-1]), said

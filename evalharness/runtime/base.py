@@ -34,6 +34,8 @@ class RuntimeSpec:
     no_deps: tuple[str, ...]  # installed without them (their declared ones are training extras)
     size: str  # roughly, on disk
     versions: tuple[str, ...] = ()  # distributions whose versions run files record
+    # what `install` says it fetches and how long that takes here (measured, clean machine)
+    fetches: str = ""
     # the environment variables its workers need (given the runtime), e.g. a config location
     environ: Callable[[Runtime], dict[str, str]] = lambda runtime: {}
     # run after the packages are installed; returns what the marker records (e.g. provenance)
@@ -136,12 +138,21 @@ def _pip(runtime: Runtime, args: list[str]) -> None:
 def install(runtime: Runtime, force: bool = False, say: Callable[[str], None] = print) -> Runtime:
     """Create (or complete) the runtime's venv, install its pinned packages, run its recipe's
     setup, and mark it installed."""
+    import time
+
     name = runtime.spec.name
     if runtime.status() == "installed" and not force:
         say(f"runtime {name} is installed at {runtime.path}")
         return runtime
+    started = time.monotonic()
+    if runtime.spec.fetches:
+        say(f"runtime {name}: {runtime.spec.fetches}")
+
+    def step(text: str) -> None:
+        say(f"[{time.monotonic() - started:5.0f} s] {text}")
+
     if not runtime.python.exists():
-        say(f"creating {runtime.path}")
+        step(f"creating {runtime.path}")
         runtime.path.parent.mkdir(parents=True, exist_ok=True)
         proc = subprocess.run(
             [sys.executable, "-m", "venv", str(runtime.path)], capture_output=True, text=True
@@ -149,10 +160,13 @@ def install(runtime: Runtime, force: bool = False, say: Callable[[str], None] = 
         if proc.returncode != 0:
             raise EvalHarnessError(f"cannot create a venv at {runtime.path}: {proc.stderr.strip()}")
     (runtime.path / MARKER).unlink(missing_ok=True)
-    say(f"installing {', '.join(runtime.spec.requirements)}")
+    wanted = runtime.spec.requirements
+    step(f"installing {len(wanted)} packages and their dependencies: {', '.join(wanted)}")
     _pip(runtime, ["-q", *runtime.spec.requirements])
-    say(f"installing {', '.join(runtime.spec.no_deps)} (without their dependencies)")
-    _pip(runtime, ["-q", "--no-deps", *runtime.spec.no_deps])
+    if runtime.spec.no_deps:
+        step(f"installing {', '.join(runtime.spec.no_deps)} (without their dependencies)")
+        _pip(runtime, ["-q", "--no-deps", *runtime.spec.no_deps])
+    step("setting up")
     provenance = runtime.spec.setup(runtime)
     if provenance is not None and runtime.spec.describe is not None:
         say(runtime.spec.describe(provenance))
@@ -163,7 +177,7 @@ def install(runtime: Runtime, force: bool = False, say: Callable[[str], None] = 
         "provenance": provenance,
     }
     (runtime.path / MARKER).write_text(json.dumps(marker, indent=1) + "\n")
-    say(f"runtime {name} is installed at {runtime.path}")
+    say(f"runtime {name} is installed at {runtime.path} ({time.monotonic() - started:.0f} s)")
     return runtime
 
 

@@ -74,6 +74,8 @@ RECIPE = RuntimeSpec(
     ),
     (f"lerobot=={LEROBOT_VERSION}",),
     "7 GB",
+    fetches="torch 2.14.1 and torchvision 0.29.1 (~5.5 GB) from this machine's disk, LeRobot"
+    " and its dependencies (~300 MB) from the package index; about 2 minutes here",
     versions=("lerobot", "torch", "torchvision", "metaworld", "mujoco", "diffusers", "datasets"),
     environ=environ,
 )
