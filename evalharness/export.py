@@ -101,7 +101,7 @@ def simulate(
     on_trial: Callable[[Any, list[Any], Mapping[str, Any]], None],
 ) -> list[Path]:
     """Re-execute `trials` (rendering LeRobot's images), one .npz per trial in `workdir`;
-    raise RunFailed (exit 4) on the first outcome that is not the recorded one."""
+    raise ReplayMismatch (exit 4) on the first outcome that is not the recorded one."""
     from evalharness.replay import ReplayMismatch, compare_outcome, compared
     from evalharness.rollout import run_trial
     from evalharness.scenarios import key_string

@@ -41,6 +41,7 @@ REPLAY_METADATA = "evalharness.replay"
 MISMATCH_EXIT = 4
 COMPARED = ("status", "success", "steps", "stages")
 MAX_ENVS = 4  # envs a replay keeps open (one per task and options)
+REPLAY_CHUNK = 1 << 20  # bytes per chunk of a replay file
 
 
 @dataclass(frozen=True)
@@ -222,10 +223,12 @@ def replay(
     from evalharness.record.writer import RunWriter
 
     result = ReplayResult()
-    with RunWriter(out, info, run.scenario_text, run.manifest) as writer:
+    # chunks of REPLAY_CHUNK bytes (a run file's are one per trial, for durability; a replay's
+    # thousands of step messages would otherwise be as many chunks, and an index as large)
+    with RunWriter(out, info, run.scenario_text, run.manifest, chunk_size=REPLAY_CHUNK) as writer:
         channels = Channels(writer, camera_size)
 
-        def finish(recorded: Mapping[str, Any], record: TrialRecord, end: int) -> None:
+        def finish(recorded: Mapping[str, Any], record: TrialRecord, start: int, end: int) -> None:
             key = trial_key_string(recorded)
             if compared(recorded, record):
                 mismatches = compare_outcome(recorded, record)
@@ -243,7 +246,8 @@ def replay(
                 result.not_compared.append(key)
                 verdict = f"not compared: {not_compared_reason(recorded)}"
             channels.log(end, f"{key}: {record.status}, success={record.success}; {verdict}")
-            writer.write(record, log_time=end)
+            # stamped at the trial's start: while a trial plays, a viewer shows its record
+            writer.write(record, log_time=start)
             result.replayed.append(record)
             result.mismatches += mismatches
             if on_trial is not None:
@@ -260,7 +264,7 @@ def replay(
                     adapter,
                     channels,
                     cameras,
-                    lambda i, record, end: finish(chosen[i], record, end),
+                    lambda i, record, start, end: finish(chosen[i], record, start, end),
                 )
             else:
                 served = (policy, token, dict(policy_args or {}))
@@ -294,12 +298,12 @@ def replay_trials(
     adapter: str,
     channels: Channels,
     cameras: Sequence[str],
-    on_record: Callable[[int, TrialRecord, int], None],
+    on_record: Callable[[int, TrialRecord, int, int], None],
 ) -> None:
     """Run each trial through `rollout.run_trial` with a recorder writing to `channels` (one env
     per task and options, the MAX_ENVS most recently built kept: a LIBERO env holds ~300 MB);
-    `on_record(index, record, end_ns)` after each. The timeline: each trial on simulation time,
-    starting on the whole second after the last."""
+    `on_record(index, record, start_ns, end_ns)` after each. The timeline: each trial on
+    simulation time, starting on the whole second after the last."""
     envs: dict[tuple[str, str], Any] = {}
     base_ns = 0
     try:
@@ -318,7 +322,7 @@ def replay_trials(
                     failed = TrialRecord.failed(
                         trial, ERROR, f"env construction failed: {type(exc).__name__}: {exc}"
                     )
-                    on_record(i, failed, base_ns)
+                    on_record(i, failed, base_ns, base_ns)
                     continue
             env = envs[env_key]
             if cameras:
@@ -330,7 +334,7 @@ def replay_trials(
             finally:
                 recorder.close()
             end = max(recorder.last_ns, base_ns)
-            on_record(i, record, end)
+            on_record(i, record, base_ns, end)
             base_ns = (math.ceil(end / 1e9) + 1) * 1_000_000_000
     finally:
         for env in envs.values():
@@ -352,13 +356,13 @@ def _replay_in_runtime(
     channels: Channels,
     cameras: Sequence[str],
     needs_images: bool,
-    finish: Callable[[Mapping[str, Any], TrialRecord, int], None],
+    finish: Callable[[Mapping[str, Any], TrialRecord, int, int], None],
 ) -> None:
     """The trials in a child of the runtime's interpreter (it loads this evalharness), which
     sends back ("message", topic, schema, t, data) for every channel message, ("trial", index,
-    record, end_ns) after each trial, ("error", text) for a user error, ("failed", text) when the
-    simulator or the policy client broke, or ("done",): a local pipe between two of our own
-    processes."""
+    record, start_ns, end_ns) after each trial, ("error", text) for a user error, ("failed",
+    text) when the simulator or the policy client broke, or ("done",): a local pipe between
+    two of our own processes."""
     import multiprocessing as mp
 
     from evalharness.executors.runtime_worker import RuntimeProcess
@@ -399,8 +403,8 @@ def _replay_in_runtime(
             if kind == "message":
                 channels.message(*message[1:])
             elif kind == "trial":
-                _, index, record, end = message
-                finish(chosen[index], record, end)
+                _, index, record, start, end = message
+                finish(chosen[index], record, start, end)
             elif kind == "error":  # the user's to fix (e.g. an unknown camera): exit 2
                 raise EvalHarnessError(message[1])
             elif kind == "failed":  # the simulator or the policy client broke: exit 3
@@ -479,7 +483,7 @@ def runtime_child(fd: int) -> None:
             spec["adapter"],
             channels,
             spec["cameras"],
-            lambda i, record, end: conn.send(("trial", i, record, end)),
+            lambda i, record, start, end: conn.send(("trial", i, record, start, end)),
         )
         conn.send(("done",))
     except (BrokenPipeError, EOFError, ConnectionResetError):

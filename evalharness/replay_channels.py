@@ -10,6 +10,7 @@ import io
 import json
 import math
 from collections.abc import Mapping, Sequence
+from importlib import resources
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -17,12 +18,15 @@ import numpy as np
 if TYPE_CHECKING:  # the writer needs mcap, which a runtime may lack
     from evalharness.record.writer import RunWriter
 
-_TIME = {
+_TIME = {  # as Foxglove's time (uint32 seconds and nanoseconds)
     "type": "object",
-    "properties": {"sec": {"type": "integer", "minimum": 0}, "nsec": {"type": "integer"}},
+    "title": "time",
+    "properties": {
+        "sec": {"type": "integer", "minimum": 0},
+        "nsec": {"type": "integer", "minimum": 0, "maximum": 999_999_999},
+    },
+    "required": ["sec", "nsec"],
 }
-_XYZ = {"type": "object", "properties": {k: {"type": "number"} for k in "xyz"}}
-_XYZW = {"type": "object", "properties": {k: {"type": "number"} for k in "xyzw"}}
 SCHEMAS: dict[str, dict[str, Any]] = {
     "evalharness.Values": {
         "type": "object",
@@ -30,7 +34,11 @@ SCHEMAS: dict[str, dict[str, Any]] = {
         "properties": {
             "timestamp": _TIME,
             "step": {"type": "integer"},
-            "values": {"type": "array", "items": {"type": "number"}},
+            "values": {
+                "type": "array",
+                "description": "null where the value is not finite (NaN, inf): a gap in a plot",
+                "items": {"type": ["number", "null"]},
+            },
         },
     },
     "evalharness.Stages": {
@@ -50,47 +58,16 @@ SCHEMAS: dict[str, dict[str, Any]] = {
             },
         },
     },
-    "foxglove.FrameTransforms": {
-        "type": "object",
-        "properties": {
-            "transforms": {
-                "type": "array",
-                "items": {
-                    "type": "object",
-                    "properties": {
-                        "timestamp": _TIME,
-                        "parent_frame_id": {"type": "string"},
-                        "child_frame_id": {"type": "string"},
-                        "translation": _XYZ,
-                        "rotation": _XYZW,
-                    },
-                },
-            }
-        },
-    },
-    "foxglove.Log": {
-        "type": "object",
-        "properties": {
-            "timestamp": _TIME,
-            "level": {"type": "integer", "description": "1 debug, 2 info, 3 warning, 4 error"},
-            "message": {"type": "string"},
-            "name": {"type": "string"},
-            "file": {"type": "string"},
-            "line": {"type": "integer"},
-        },
-    },
-    "foxglove.CompressedImage": {
-        "type": "object",
-        "properties": {
-            "timestamp": _TIME,
-            "frame_id": {"type": "string"},
-            "data": {"type": "string", "contentEncoding": "base64"},
-            "format": {"type": "string"},
-        },
-    },
 }
 for _name, _schema in SCHEMAS.items():
     _schema["title"] = _name
+# Foxglove's well-known schemas, verbatim as @foxglove/schemas 2.1.0 publishes them (required
+# lists, the LogLevel enum, time bounds): viewers know them by name and by content
+SCHEMAS.update(
+    json.loads(resources.files("evalharness").joinpath("foxglove_schemas.json").read_text())[
+        "schemas"
+    ]
+)
 
 
 class Recorder:
@@ -166,6 +143,8 @@ class Recorder:
                     "rotation": dict(zip("xyzw", map(float, quat), strict=True)),
                 }
                 for name, (pos, quat) in poses(obs).items()
+                # a pose with NaN or inf is left out at that step (JSON has no such number)
+                if np.all(np.isfinite(pos)) and np.all(np.isfinite(quat))
             ]
             self.out.message(
                 "/replay/tf", "foxglove.FrameTransforms", t, {"transforms": transforms}
@@ -209,10 +188,11 @@ class Channels:
             if schema not in self.schemas:
                 self.schemas[schema] = self.writer.register_schema(schema, SCHEMAS[schema])
             channel = self.ids[topic] = self.writer.register_channel(topic, self.schemas[schema])
-        self.writer.add_message(channel, t, json.dumps(data).encode())
+        # never a NaN or Infinity literal: that is not JSON, and viewers refuse the message
+        self.writer.add_message(channel, t, json.dumps(data, allow_nan=False).encode())
 
     def values(self, topic: str, t: int, step: int, values: Any) -> None:
-        vals = [float(v) if math.isfinite(float(v)) else 0.0 for v in np.asarray(values).ravel()]
+        vals = [float(v) if math.isfinite(float(v)) else None for v in np.asarray(values).ravel()]
         self.message(
             topic, "evalharness.Values", t, {"timestamp": stamp(t), "step": step, "values": vals}
         )

@@ -618,6 +618,15 @@ def prepare(cfg: RunConfig) -> PreparedRun:
             )
             assert served is not None
             notes += [f"not as openpi's client: {d}" for d in served["served"]["deviations"]]
+        elif lerobot is not None and served is not None:
+            n = int(served["batching"].get("instances") or 1)
+            workers = cfg.workers or os.cpu_count() or 1
+            notes.append(
+                f"a LeRobot policy runs one trial at a time per copy: {n} cop"
+                + ("y" if n == 1 else "ies")
+                + f" for {workers} workers"
+                + ("" if n >= workers else " (--policy-instances N loads N)")
+            )
         elif served is not None and not served["batching"].get("batched", True):
             n = int(served["batching"].get("instances") or 1)
             notes.append(

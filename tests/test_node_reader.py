@@ -167,9 +167,9 @@ def _shape_problems(ours: dict[str, Any], theirs: dict[str, Any], where: str) ->
 
 
 def test_replay_channels_use_foxglove_published_schemas():
-    """The replay file's foxglove.* schemas declare only fields of Foxglove's own published
-    JSON schemas (@foxglove/schemas 2.1.0), with the same types; and every replay schema passes
-    the viewer parser rules."""
+    """The replay file's foxglove.* schemas are Foxglove's own published JSON schemas
+    (@foxglove/schemas 2.1.0, as its npm package exports them), verbatim: required lists, the
+    LogLevel enum, the time bounds; and every replay schema passes the viewer parser rules."""
     from test_record_integrity import viewer_schema_problems
 
     from evalharness.replay import SCHEMAS
@@ -184,13 +184,76 @@ def test_replay_channels_use_foxglove_published_schemas():
     )
     assert proc.returncode == 0, proc.stderr
     published = json.loads(proc.stdout)
-    assert set(published) == {"FrameTransforms", "CompressedImage", "Log"}
+    assert {"FrameTransforms", "CompressedImage", "Log", "SceneUpdate"} <= set(published)
     for name, theirs in published.items():
-        ours = SCHEMAS[f"foxglove.{name}"]
-        assert theirs["title"] == ours["title"]
-        assert _shape_problems(ours, theirs, name) == []
+        assert SCHEMAS[f"foxglove.{name}"] == theirs, name
     for name, schema in SCHEMAS.items():
         assert viewer_schema_problems(schema) == [], name
+
+
+def strict(schema):
+    """`schema` with no room for extra fields: additionalProperties false on every object."""
+    if isinstance(schema, dict):
+        out = {k: strict(v) for k, v in schema.items()}
+        if out.get("type") == "object" and "properties" in out:
+            out["additionalProperties"] = False
+        return out
+    if isinstance(schema, list):
+        return [strict(v) for v in schema]
+    return schema
+
+
+def test_every_replay_message_is_strictly_valid_and_nan_is_null(tmp_path, cli):
+    """A fresh replay's messages validate strictly (no extra fields, every required one) against
+    the schemas their channels declare, which are Foxglove's for foxglove.*; a NaN in an
+    observation is written as null (a gap in a plot), never as an invalid JSON literal; the
+    trial record is stamped at the trial's start; the file is chunked by size."""
+    import jsonschema
+    from mcap.reader import make_reader
+
+    from evalharness.replay import SCHEMAS
+
+    run = cli("run", "--policy", "plugin:oracle", "--suite", "smoke", "--episodes", "1",
+              "--trials", "2", "-o", "run.mcap", "--quiet", cwd=tmp_path)  # fmt: skip
+    assert run.returncode == 0, run.stderr
+    rep = cli("replay", "run.mcap", "--all", "-o", "replay.mcap", cwd=tmp_path)
+    assert rep.returncode == 0, rep.stderr
+    seen, starts, trials = set(), {}, []
+    with open(tmp_path / "replay.mcap", "rb") as fh:
+        reader = make_reader(fh)
+        summary = reader.get_summary()
+        for schema, channel, message in reader.iter_messages():
+            declared = json.loads(schema.data)
+            if schema.name.startswith("foxglove."):
+                assert declared == SCHEMAS[schema.name]
+            data = json.loads(message.data)
+            jsonschema.validate(data, strict(declared))
+            seen.add(schema.name)
+            if channel.topic == "/evalharness/trial":
+                trials.append(message.log_time)
+            elif channel.topic == "/replay/action" and data["step"] == 1:
+                starts.setdefault(len(starts), message.log_time)
+    assert {"foxglove.Log", "foxglove.FrameTransforms", "evalharness.Values"} <= seen
+    n = len(read_run(tmp_path / "run.mcap").trials)
+    assert len(trials) == len(starts) == n >= 2
+    for i in range(n):  # each record at or before its trial's first action: at the start
+        assert trials[i] <= starts[i] and (i + 1 == n or starts[i] < trials[i + 1])
+    assert len(summary.chunk_indexes) < summary.statistics.message_count / 20
+    from evalharness.record.writer import RunWriter
+    from evalharness.replay_channels import Channels
+
+    recorded = read_run(tmp_path / "run.mcap")
+    with RunWriter(
+        tmp_path / "nan.mcap", recorded.info, recorded.scenario_text, recorded.manifest
+    ) as writer:
+        Channels(writer, 32).values("/replay/obs/state", 0, 0, [1.0, float("nan"), float("inf")])
+    with open(tmp_path / "nan.mcap", "rb") as fh:
+        (message,) = [
+            m for _, c, m in make_reader(fh).iter_messages() if c.topic != "/evalharness/trial"
+        ]
+    written = json.loads(message.data)  # strict JSON: no NaN literal
+    assert written["values"] == [1.0, None, None]
+    jsonschema.validate(written, strict(SCHEMAS["evalharness.Values"]))
 
 
 def test_a_replay_file_is_committed_and_read_by_mcap_core(committed):

@@ -198,6 +198,9 @@ def viewer_schema_problems(schema: dict, where: str = "$") -> list[str]:
     for name, field in props.items():
         kind = field.get("type")
         here = f"{where}.{name}"
+        consts = [o.get("const") for o in field.get("oneOf", [])]
+        if kind is None and consts and all(isinstance(c, int) for c in consts):
+            continue  # an enum (foxglove.LogLevel): an integer to a parser
         if kind in ("boolean", "number", "integer"):
             continue
         if kind == "string":
@@ -207,6 +210,12 @@ def viewer_schema_problems(schema: dict, where: str = "$") -> list[str]:
             problems += viewer_schema_problems(field, here)
         elif kind == "array":
             item = field.get("items", {})
+            if isinstance(item.get("type"), list):  # nullable items: ["number", "null"]
+                kinds = [k for k in item["type"] if k != "null"]
+                item = {**item, "type": kinds[0] if len(kinds) == 1 else kinds}
+            consts = [o.get("const") for o in item.get("oneOf", [])]
+            if item.get("type") is None and consts and all(isinstance(c, int) for c in consts):
+                continue  # an array of an enum
             if item.get("type") == "object":
                 problems += viewer_schema_problems(item, here + "[]")
             elif item.get("type") not in ("boolean", "string", "number", "integer"):

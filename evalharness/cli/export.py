@@ -87,8 +87,12 @@ def export(
         )
     plan = planned_trials(run)
     chosen = select(run, plan, keys, False, every or successes)
+    failed = [r for r in chosen if r.get("status") != "ok"]
+    if failed:  # an error or a timeout is no episode: its steps stopped where the fault was
+        click.echo(f"skipping {len(failed)} trials recorded as error or timeout", err=True)
+        chosen = [r for r in chosen if r.get("status") == "ok"]
     if successes:
-        chosen = [r for r in chosen if r["success"] and r.get("status") == "ok"]
+        chosen = [r for r in chosen if r["success"]]
     if not chosen:
         raise EvalHarnessError(f"no {'successful ' if successes else ''}trials in {run_file}")
     recorded = run.info["policy"]

@@ -64,11 +64,15 @@ class RunWriter:
         manifest: dict[str, Any],
         *,
         schema_version: int = SCHEMA_VERSION,  # another only to test readers' refusal
+        chunk_size: int = 0,  # 0: a chunk per message (run files); replay files chunk by size
     ) -> None:
         self.path = Path(path)
         self._fh: IO[bytes] = open(self.path, "wb")  # noqa: SIM115 (closed in close())
         self._writer = Writer(
-            self._fh, chunk_size=0, compression=CompressionType.NONE, enable_data_crcs=True
+            self._fh,
+            chunk_size=chunk_size,
+            compression=CompressionType.NONE,
+            enable_data_crcs=True,
         )
         self._writer.start(profile=PROFILE, library=f"evalharness {__version__}")
         info = {**info, "schema_version": schema_version}  # what this writer writes
