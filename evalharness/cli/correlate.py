@@ -8,7 +8,6 @@ from pathlib import Path
 import click
 
 from evalharness.cli import exit_codes
-from evalharness.cli.options import PROBABILITY
 
 
 @click.command(epilog=exit_codes(0, 2))
@@ -23,7 +22,7 @@ from evalharness.cli.options import PROBABILITY
 )
 @click.option(
     "--confidence",
-    type=PROBABILITY,
+    type=float,
     default=0.95,
     show_default=True,
     help="Confidence level of the correlation intervals.",
