@@ -314,6 +314,11 @@ def test_lerobot_policy_bad_input_is_one_line_before_any_trial(lerobot, cli, tmp
     config = json.loads((wide / "config.json").read_text())
     config["input_features"]["observation.state"]["shape"] = [8]
     (wide / "config.json").write_text(json.dumps(config))
+    two = tmp_path / "two-cameras"
+    shutil.copytree(last, two)
+    config = json.loads((two / "config.json").read_text())
+    config["input_features"]["observation.images.wrist"] = {"type": "VISUAL", "shape": [3, 64, 64]}
+    (two / "config.json").write_text(json.dumps(config))
     (tmp_path / "big.toml").write_text(
         (lerobot["work"] / "eval.toml").read_text().replace("camera_size = 64", "camera_size = 96")
     )
@@ -323,6 +328,8 @@ def test_lerobot_policy_bad_input_is_one_line_before_any_trial(lerobot, cli, tmp
         (["--policy", f"lerobot:{tmp_path / 'nowhere'}", "--suite", suite], "no such directory"),
         (["--policy", f"lerobot:{empty}", "--suite", suite], "is not a saved LeRobot policy"),
         (["--policy", f"lerobot:{wide}", "--suite", suite], "observation.state of shape [8]"),
+        (["--policy", f"lerobot:{two}", "--suite", suite],
+         "declares input 'observation.images.wrist'"),
         (["--policy", f"lerobot:{last}", "--suite", str(tmp_path / "big.toml")],
          "set camera_size = 64"),
         (["--policy", f"lerobot:{last}", "--suite", "metaworld-mt10", "--tasks",
