@@ -67,17 +67,26 @@ class VarianceRow:
         return math.sqrt(total) / self.n_trials
 
     def std_interval(self, confidence: float = 0.95) -> tuple[float, float]:
-        """Chi-square interval for the standard deviation over repeats (normal rates)."""
+        """Chi-square interval for the standard deviation over repeats (normal rates); its upper
+        end capped at 0.5, the largest standard deviation a rate in [0, 1] can have (with 2
+        repeats the chi-square bound is 32 times the observed std). (nan, nan) when the spread
+        cannot be estimated: fewer than 2 repeats, or every repeat gave the same rate (a
+        sample std of 0 says nothing of the spread's size; see `std_estimable`)."""
         from scipy import stats
 
         r = len(self.rates)
-        if r < 2:
+        if not self.std_estimable:
             return float("nan"), float("nan")
         s, q = self.std, (1 - confidence) / 2
         return (
             s * math.sqrt((r - 1) / stats.chi2.ppf(1 - q, r - 1)),
-            s * math.sqrt((r - 1) / stats.chi2.ppf(q, r - 1)),
+            min(0.5, s * math.sqrt((r - 1) / stats.chi2.ppf(q, r - 1))),
         )
+
+    @property
+    def std_estimable(self) -> bool:
+        """Whether the repeats can bound their spread: at least 2, not all equal."""
+        return len(self.rates) >= 2 and len(set(self.rates)) > 1
 
 
 def run_file(out_dir: Path, trials_per_episode: int, repeat: int) -> Path:
@@ -144,7 +153,8 @@ def variance_json(rows: Sequence[VarianceRow], fixed_noise: bool) -> dict[str, A
                 "max": max(r.rates),
                 "binomial_std": r.binomial_std,
                 "conditional_std": r.conditional_std,
-                "std_ci95": list(r.std_interval()),
+                # null when the spread cannot be estimated (see VarianceRow.std_interval)
+                "std_ci95": list(r.std_interval()) if r.std_estimable else None,
             }
             for r in rows
         ],

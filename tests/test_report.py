@@ -102,12 +102,20 @@ def test_the_page_renders_without_console_errors_and_holds_every_section(page):
     # the results table: tasks as columns, best green / second yellow, p in small type, legend
     classes = [a.get("class") for t, a in dom.tags if t == "td"]
     assert "best" in classes
-    headers = re.findall(r"<th>([^<]*)</th>", proc.stdout)
+    headers = [h.replace("<wbr>", "") for h in re.findall(r"<th>(.*?)</th>", proc.stdout)]
     assert headers[headers.index("run", 1) + 1 : headers.index("run", 1) + 2 + len(tasks)] == [
         *tasks,
         "pooled",
     ]
     assert "(p=" in text and "best" in text and "second" in text
+    # every rate with its interval, as the LaTeX table; headers break between words only
+    results = proc.stdout[proc.stdout.index('id="results"') :]
+    results = results[: results.index("</table>")]
+    assert results.count("<br><small>[") == 2 * (len(tasks) + 1)
+    assert (
+        "reach-<wbr>v3" in proc.stdout
+        and "overflow-wrap:anywhere;min-width" not in html.read_text()
+    )
     # the forest plot: one marker per task and the pooled row
     assert sum(1 for t, _ in dom.tags if t == "rect") == len(tasks) + 1
     # every failed trial of the noisy run has its replay command
@@ -115,6 +123,7 @@ def test_the_page_renders_without_console_errors_and_holds_every_section(page):
     assert len(failed) > 0
     for key in failed:
         assert f"--trial {key}" in text
+    assert "--cameras corner" in text and "the corner camera" in text  # what Foxglove shows
     # self-contained: nothing loaded from anywhere
     assert not re.search(r"(src|href)=['\"]?(https?:|//)", html.read_text())
     assert "<script" not in html.read_text()
@@ -229,3 +238,13 @@ def test_the_forest_plot_draws_each_difference_where_its_numbers_say(tmp_path, c
         shown, drawn = seen[name]
         assert shown == pytest.approx(diff, abs=0.05), name
         assert drawn == pytest.approx(diff, abs=1.0), name
+
+
+def test_a_tie_of_all_runs_has_no_best_and_long_names_break_between_words():
+    from evalharness.report.html import header, ranks
+
+    assert ranks([0.0, 0.0, 0.0]) == ["", "", ""]  # 0.0 % everywhere is no one's best
+    assert ranks([1.0, 1.0, 0.5]) == ["best", "best", "second"]
+    assert ranks([0.2, 0.9]) == ["second", "best"]
+    name = "KITCHEN_SCENE3_turn_on_the_stove"
+    assert header(name) == "KITCHEN_<wbr>SCENE3_<wbr>turn_<wbr>on_<wbr>the_<wbr>stove"

@@ -119,8 +119,11 @@ def _variance(cli, tmp_path, name, *extra):
 
 def test_variance_fixed_noise_is_exactly_zero_and_varied_noise_is_not(tmp_path, cli):
     varied, out = _variance(cli, tmp_path, "varied")
-    fixed, _ = _variance(cli, tmp_path, "fixed", "--fixed-noise")
+    fixed, fixed_out = _variance(cli, tmp_path, "fixed", "--fixed-noise")
     assert all(row["std"] == 0.0 for row in fixed["rows"])
+    # identical repeats bound no spread: said, not printed as an interval [0, 0]
+    assert all(row["std_ci95"] is None for row in fixed["rows"])
+    assert "not estimable (repeats agree)" in (fixed_out / "variance.md").read_text()
     assert any(row["std"] > 0 for row in varied["rows"])
     assert varied["ddof"] == 1 and (out / "variance.png").exists()
     # repeats share scenes, not noise
@@ -136,6 +139,14 @@ def test_variance_row_statistics():
     row = VarianceRow(10, 40, (0.5, 0.6, 0.4))
     assert row.mean == pytest.approx(0.5) and row.std == pytest.approx(0.1)
     assert row.binomial_std == pytest.approx(np.sqrt(0.25 / 40))
+    # 2 repeats: the chi-square upper bound is 31.9 x the std; a rate's std is at most 0.5
+    two = VarianceRow(10, 40, (0.2, 0.8))
+    from scipy import stats
+
+    assert two.std * np.sqrt(1 / stats.chi2.ppf(0.025, 1)) > 0.5
+    assert two.std_interval()[1] == 0.5
+    same = VarianceRow(10, 40, (0.3, 0.3, 0.3))
+    assert not same.std_estimable and all(np.isnan(same.std_interval()))
 
 
 def _sweep_result(tasks, epochs=(1, 2, 3)):

@@ -215,6 +215,7 @@ def variance(
     several trials-per-episode counts: mean, std (ddof=1), min, max vs the binomial std.
     Re-running resumes (--force starts every run file over)."""
     from evalharness.outputs import ensure_dir, write_text
+    from evalharness.policies.loader import parse_policy_args
     from evalharness.report.studies import (
         require_plotting,
         variance_markdown,
@@ -258,7 +259,12 @@ def variance(
     rows = run_variance(base, counts, repeats, out, fixed_noise, on_run=_log(quiet))
     write_text(out / "variance.md", variance_markdown(rows, base.command, fixed_noise))
     write_text(out / "variance.json", json.dumps(variance_json(rows, fixed_noise), indent=2))
-    variance_plot(rows, out / "variance.png", title=f"{policy_spec} @ {checkpoint or '-'}")
+    args = " ".join(f"{k}={v}" for k, v in sorted(parse_policy_args(policy_args).items()))
+    variance_plot(
+        rows,
+        out / "variance.png",
+        title=f"{policy_spec}{' ' + args if args else ''} @ {checkpoint or 'no checkpoint'}",
+    )
     headers, body = variance_table(rows)
     click.echo(render(headers, body))
     _error_summaries(run_file(out, n, r) for n in counts for r in range(repeats))

@@ -24,9 +24,10 @@ checkpoints see the same draws at the same trial (common random numbers). torch 
 thread (results do not depend on the machine's core count).
 
 One trial at a time per policy copy (no ``act_batch``: LeRobot's action queue belongs to the
-policy object); ``--policy-instances N`` serves N trials at once, their ``select_action`` calls
-one after another (the global generator is the process's: two trials drawing at once from it
-would draw each other's noise; the first version did, and the worker-count test caught it).
+policy object); ``--policy-instances N`` serves N trials at once, their steps one after another
+(the global generator is the process's: two trials drawing at once from it would draw each
+other's noise, and a copy being built initialises its weights from it; the first versions did,
+and the worker-count test caught both).
 """
 
 from __future__ import annotations
@@ -42,8 +43,10 @@ from evalharness.policies import CONTROLLED, TrialContext, state_of
 from evalharness.policies.lerobot_dir import METAWORLD_STATE_DIM, LeRobotDir, parse_lerobot
 
 # torch's global generator is one per process, and the policy service runs its instances in
-# threads: one select_action at a time holds it (else one trial draws from another's state)
-_GLOBAL_GENERATOR = threading.Lock()
+# threads: whatever may draw from it (building a policy initialises weights with it before
+# loading them; select_action samples noise) holds this lock, else one trial draws from another
+# trial's state, or a second copy being built draws from the first one's trial
+_GLOBAL_GENERATOR = threading.RLock()
 
 
 def lerobot_versions() -> dict[str, str]:
@@ -100,6 +103,10 @@ class LeRobotPolicy:
 
     # -- building, once the benchmark is known (make_policy takes its env config) --------
     def _build(self, adapter: str, task: str) -> None:
+        with _GLOBAL_GENERATOR:
+            self._build_locked(adapter, task)
+
+    def _build_locked(self, adapter: str, task: str) -> None:
         if self._adapter == adapter:
             return
         from lerobot.envs.factory import make_env_pre_post_processors
@@ -140,7 +147,8 @@ class LeRobotPolicy:
 
         self.dir.check_options(ctx.adapter, ctx.options, ctx.task)
         self._build(ctx.adapter, ctx.task)
-        self.policy.reset()
+        with _GLOBAL_GENERATOR:
+            self.policy.reset()
         self._rng = torch.Generator().manual_seed(ctx.noise_seed).get_state()
         self._instruction = ctx.instruction
 
@@ -166,17 +174,18 @@ class LeRobotPolicy:
 
         if self.policy is None or self._rng is None:
             raise EvalHarnessError(f"{self.spec}: act before reset")
-        observation = preprocess_observation(self._env_observation(obs))
-        observation["task"] = [self._instruction]
-        observation = self.env_pre(observation)
-        observation = self.pre(observation)
-        with _GLOBAL_GENERATOR, torch.random.fork_rng(devices=[]):
-            torch.set_rng_state(self._rng)
-            with torch.inference_mode():
-                action = self.policy.select_action(observation)
-            self._rng = torch.get_rng_state()
-        action = self.post(action)
-        action = self.env_post({ACTION: action})[ACTION]
+        with _GLOBAL_GENERATOR:  # the whole step: processors included, nothing else draws
+            observation = preprocess_observation(self._env_observation(obs))
+            observation["task"] = [self._instruction]
+            observation = self.env_pre(observation)
+            observation = self.pre(observation)
+            with torch.random.fork_rng(devices=[]):
+                torch.set_rng_state(self._rng)
+                with torch.inference_mode():
+                    action = self.policy.select_action(observation)
+                self._rng = torch.get_rng_state()
+            action = self.post(action)
+            action = self.env_post({ACTION: action})[ACTION]
         out = action.to("cpu").numpy()
         if out.ndim != 2 or out.shape[0] != 1:
             raise EvalHarnessError(f"{self.spec}: select_action returned shape {out.shape}")

@@ -19,7 +19,7 @@ h1{font-size:1.5em}h2{font-size:1.2em;margin-top:2em;border-bottom:1px solid #dd
 table{border-collapse:collapse;margin:.8em 0;font-size:.92em}
 td,th{border:1px solid #ccc;padding:3px 7px;text-align:right;vertical-align:top}
 td:first-child,th:first-child{text-align:left}
-th{background:#f4f4f4;overflow-wrap:anywhere;min-width:4em}
+th{background:#f4f4f4;overflow-wrap:normal;word-break:normal;hyphens:none;min-width:4em}
 code{overflow-wrap:anywhere}
 td.best{background:#c8efc0;font-weight:600}td.second{background:#fbf1b3}
 small{color:#555}
@@ -32,10 +32,19 @@ table.prov td,table.prov th{text-align:left}.nw{white-space:nowrap}
 """
 
 
+def header(text: str) -> str:
+    """A column header that breaks only between words: after `_`, `-`, `/` (LIBERO's long task
+    names), never inside one."""
+    out = escape(text)
+    for sep in ("_", "-", "/"):
+        out = out.replace(sep, sep + "<wbr>")
+    return out
+
+
 def html_table_of(
     headers: Sequence[str], rows: Sequence[Sequence[str]], raw: bool = False, cls: str = ""
 ) -> str:
-    head = "".join(f"<th>{escape(h)}</th>" for h in headers)
+    head = "".join(f"<th>{header(h)}</th>" for h in headers)
     body = "".join(
         "<tr>" + "".join(f"<td>{c if raw else escape(str(c))}</td>" for c in row) + "</tr>"
         for row in rows
@@ -75,10 +84,11 @@ def provenance(runs: Sequence[Run]) -> str:
 
 
 def ranks(values: Sequence[float]) -> list[str]:
-    """'best' / 'second' / '' per value (the highest, the next distinct value)."""
+    """'best' / 'second' / '' per value (the highest, the next distinct value); nothing when
+    every value is the same (a tie of all, e.g. 0.0 everywhere, has no best)."""
     distinct = sorted({v for v in values if v == v}, reverse=True)
     marks = {}
-    if distinct:
+    if len(distinct) > 1:
         marks[distinct[0]] = "best"
     if len(distinct) > 1:
         marks[distinct[1]] = "second"
@@ -103,7 +113,7 @@ def results_table(report: CompareReport) -> str:
         rows.append([table[c].rate_other.estimate if c in table else float("nan") for c in columns])
     marks = [ranks([r[j] for r in rows]) for j in range(len(columns))]
     html = ["<table><thead><tr><th>run</th>"]
-    html += [f"<th>{escape(c)}</th>" for c in columns]
+    html += [f"<th>{header(c)}</th>" for c in columns]
     html.append("</tr></thead><tbody>")
     labels = [report.baseline.label, *(c.run for c in report.comparisons)]
     for i, (label, rates) in enumerate(zip(labels, rows, strict=True)):
@@ -112,6 +122,10 @@ def results_table(report: CompareReport) -> str:
             mark = marks[j][i]
             cls = f" class='{mark}'" if mark else ""
             cell = pct(rates[j])
+            source = tables[0].get(col) if i == 0 else tables[i - 1].get(col)
+            if source is not None:  # the rate's interval, as the LaTeX table has it
+                ci = source.rate_base if i == 0 else source.rate_other
+                cell += f"<br><small>[{pct(ci.low)}, {pct(ci.high)}]</small>"
             if i > 0 and col in tables[i - 1]:
                 t = tables[i - 1][col]
                 if report.comparisons[i - 1].sequential is not None:
@@ -128,7 +142,9 @@ def results_table(report: CompareReport) -> str:
     test = first.pooled.p_method or first.pooled.mcnemar.method
     html.append(
         "<p class='legend'><span class='best'>best</span><span class='second'>second</span>"
-        f" success rate (%) per task and pooled; (p=...) the paired p against the baseline"
+        f" success rate (%) per task and pooled, with its {100 * (1 - report.alpha):g}%"
+        f" interval ({'Wilson' if report.inference == 'scenes' else 'cluster-robust t'});"
+        " (p=...) the paired p against the baseline"
         f" ({escape(test)} for the pooled row of the first comparison), answering"
         f" {escape(question)}; * significant at alpha={report.alpha} (tasks: after Holm; the"
         " pooled cell: its own p); (seq): a sequential run, whose fixed-n p is not valid."

@@ -29,6 +29,8 @@ from evalharness.report.cells import (
 from evalharness.report.html import CSS, html_table_of, provenance, results_table
 
 FAILED_SHOWN = 25  # replay commands listed per run (then one --failures command)
+# a camera every task of the adapter has, for the replay commands (Foxglove's image panel)
+REPLAY_CAMERA = {"metaworld": "corner", "robosuite": "agentview", "libero": "agentview"}
 
 
 def _forest(report: CompareReport) -> str:
@@ -126,19 +128,23 @@ def _failed(run: Run) -> str:
     if failed and adapter == "manual":
         parts.append(f"<p>{len(failed)} failed trial(s); real-robot trials cannot be replayed.</p>")
     elif failed:
+        camera = REPLAY_CAMERA.get(adapter)
+        cams = f" --cameras {camera}" if camera else ""
         commands = [
             f"evalharness replay {path} --trial {shlex.quote(k)} -o"
-            f" {shlex.quote('replay-' + k.replace('/', '_') + '.mcap')}"
+            f" {shlex.quote('replay-' + k.replace('/', '_') + '.mcap')}{cams}"
             for k in failed[:FAILED_SHOWN]
         ]
         more = len(failed) - FAILED_SHOWN
         if more > 0:
             commands.append(
                 f"# ... and {more} more: evalharness replay {path} --failures -o failures.mcap"
+                + cams
             )
+        what = "steps, poses" + (f" and the {camera} camera" if camera else "")
         parts.append(
-            f"<p>{len(failed)} failed trial(s); each replays bit for bit (steps, poses, cameras"
-            " for Foxglove):</p><pre>\n" + escape("\n".join(commands)) + "\n</pre>"
+            f"<p>{len(failed)} failed trial(s); each replays bit for bit ({what}, for"
+            " Foxglove):</p><pre>\n" + escape("\n".join(commands)) + "\n</pre>"
         )
     else:
         parts.append("<p>no failed trial</p>")

@@ -207,7 +207,9 @@ def variance_table(rows: Sequence[VarianceRow]) -> tuple[list[str], list[list[st
             pct(max(r.rates), 2),
             pct(r.binomial_std, 2),
             pct(r.conditional_std, 2),
-            "[{}, {}]".format(*(pct(x, 2) for x in r.std_interval())),
+            "[{}, {}]".format(*(pct(x, 2) for x in r.std_interval()))
+            if r.std_estimable
+            else "not estimable (" + ("one repeat" if len(r.rates) < 2 else "repeats agree") + ")",
         ]
         for r in rows
     ]
@@ -228,7 +230,9 @@ def variance_markdown(rows: Sequence[VarianceRow], command: str, fixed_noise: bo
             f"Command: `{command}`",
             "",
             f"Same scenes, {how}. std is the sample standard deviation over repeats (ddof=1),"
-            " with a chi-square 95% interval. Two references: binomial std is sqrt(p(1-p)/N) at"
+            " with a chi-square 95% interval (its upper end capped at 50 points, the largest std a"
+            " rate can have; not estimable when every repeat gave the same rate). Two"
+            " references: binomial std is sqrt(p(1-p)/N) at"
             " the mean rate (every trial a fresh draw from the pooled rate); conditional std is"
             " sqrt(sum_i T p_i(1-p_i))/N over the scenes' own rates p_i, estimated from all"
             " repeats: the spread of independent trials on these fixed scenes. The conditional"
@@ -255,7 +259,7 @@ def variance_figure(rows: Sequence[VarianceRow], title: str = "") -> Any:
     fig, ax = plt.subplots(figsize=(7, 4.4))
     n = [r.trials_per_episode for r in rows]
     std = [100 * r.std for r in rows]
-    bands = [r.std_interval() for r in rows]
+    bands = [r.std_interval() if r.std_estimable else (r.std, r.std) for r in rows]
     ax.errorbar(
         n,
         std,
