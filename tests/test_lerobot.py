@@ -404,9 +404,9 @@ print(json.dumps(out))
 def test_lerobot_metaworld_images_are_lerobots_own_and_its_seed_does_not_set_the_scene(tmp_path):
     """Our Meta-World adapter in LeRobot's image convention renders what LeRobot's own
     MetaworldEnv renders: after a step, bit for bit (same scene, same action). Its first frame
-    differs only in the goal marker, which LeRobot's env shows where the env's previous episode
-    had it (Meta-World moves the marker after its last kinematics pass; we draw it where it
-    is). And LeRobot's env takes its scene from numpy's global generator: `reset(seed=0)` gives
+    differs only in the goal marker, which LeRobot's env shows at the goal of the reset's first,
+    discarded draw (Meta-World's reset runs reset_model twice and moves the marker after the
+    last kinematics pass; we draw it where the goal is). And LeRobot's env takes its scene from numpy's global generator: `reset(seed=0)` gives
     another scene when that generator holds another state (what the README says of
     lerobot-eval's episodes)."""
     out = runtime_python(LEROBOT_ENV_PROBE, str(tmp_path))
@@ -442,26 +442,29 @@ def test_lerobot_metaworld_images_are_lerobots_own_and_its_seed_does_not_set_the
     assert rows.max() - rows.min() < 30 and cols.max() - cols.min() < 30  # in one place
 
 
-def test_the_first_frame_does_not_depend_on_the_previous_trial():
-    """An image policy's first frame is the trial's own: an env that ran another trial first
-    renders it as a fresh env does (the goal marker included)."""
+def test_the_first_frame_shows_the_goal_where_it_is():
+    """An image policy's first frame shows the goal marker at the goal the observation reports
+    (Meta-World's reset leaves it at the goal of a discarded draw), and an env that ran another
+    trial first renders the trial's first frame as a fresh env does."""
     from evalharness.scenarios import parse_scenario
-
-    scenario = parse_scenario((ROOT / "scenarios" / "metaworld-mt10-cameras.toml").read_text(), "x")
-    trials = [t for t in scenario.trials(0) if t.key.task == "drawer-close-v3"]
-    a, b = trials[0], next(t for t in trials if t.key.episode == 1)
     from evalharness.suites.metaworld import MetaWorldTaskEnv
 
+    scenario = parse_scenario((ROOT / "scenarios" / "metaworld-lerobot.toml").read_text(), "x")
+    trials = [t for t in scenario.trials(0) if t.key.task == "drawer-close-v3"]
+    a, b = trials[0], next(t for t in trials if t.key.episode == 1)
     fresh = MetaWorldTaskEnv("drawer-close-v3", a.options)
     used = MetaWorldTaskEnv("drawer-close-v3", a.options)
     try:
+        expected = fresh.reset(a)
+        marker = fresh._env.data.site("goal").xpos  # where the renderer draws it
+        np.testing.assert_allclose(marker, expected["state"][36:39], atol=1e-9)
         used.reset(b)
         for _ in range(3):
             used.step(np.zeros(4))
-        expected, got = fresh.reset(a), used.reset(a)
-        assert set(got) == {"state", "corner_image", "gripperPOV_image"}
-        for key, image in expected.items():
-            np.testing.assert_array_equal(got[key], image, err_msg=key)
+        got = used.reset(a)
+        assert set(got) == {"state", "corner2_image"}
+        for key, value in expected.items():
+            np.testing.assert_array_equal(got[key], value, err_msg=key)
     finally:
         fresh.close()
         used.close()

@@ -160,9 +160,9 @@ class MetaWorldTaskEnv:
         env._freeze_rand_vec = True
         self._info = {}
         if self.render:
-            # Meta-World moves its goal marker (a site) after the reset's last kinematics
-            # pass: without this, the first frame shows the goal of the env's previous trial,
-            # and an image policy's first action would depend on which trial ran before
+            # Meta-World's reset runs reset_model twice (its own call, then gymnasium's) and
+            # moves the goal marker (a site) after the last kinematics pass: without this, the
+            # first frame shows the marker at the goal of the first, discarded draw
             import mujoco
 
             mujoco.mj_forward(env.model, env.data)
