@@ -52,8 +52,7 @@ def lerobot_options(options: Mapping[str, Any], camera_size: int) -> dict[str, A
 class EpisodeRecorder:
     """A `run_trial` observer that keeps each step's observation and executed action."""
 
-    def __init__(self, with_images: bool) -> None:
-        self.with_images = with_images
+    def __init__(self) -> None:
         self.images: list[np.ndarray] = []
         self.states: list[np.ndarray] = []
         self.actions: list[np.ndarray] = []
@@ -67,8 +66,7 @@ class EpisodeRecorder:
         obs = self._obs
         state = np.asarray(obs["state"] if isinstance(obs, Mapping) else obs, dtype=np.float64)
         self.states.append(state[:METAWORLD_STATE_DIM].astype(np.float32))
-        if self.with_images:
-            self.images.append(np.asarray(obs["corner2_image"], dtype=np.uint8))
+        self.images.append(np.asarray(obs["corner2_image"], dtype=np.uint8))
         self.actions.append(np.asarray(action, dtype=np.float32))
         self.success.append(bool(result.success))
         self._obs = result.obs
@@ -84,9 +82,8 @@ class EpisodeRecorder:
             "success": np.asarray(self.success, dtype=bool),
             "done": done,
             "meta": np.asarray(json.dumps({"task": task, "key": key})),
+            "image": np.stack(self.images) if n else np.zeros((0, 1, 1, 3), np.uint8),
         }
-        if self.with_images:
-            arrays["image"] = np.stack(self.images)
         np.savez(path, **arrays)
 
 
@@ -106,11 +103,6 @@ def simulate(
     from evalharness.rollout import run_trial
     from evalharness.scenarios import key_string
 
-    if adapter != "metaworld":
-        raise EvalHarnessError(
-            f"export --lerobot writes what LeRobot's Meta-World env shows a policy; this run's"
-            f" suite adapter is {adapter!r}"
-        )
     paths = []
     envs: dict[str, Any] = {}
     try:
@@ -122,7 +114,7 @@ def simulate(
                     env.close()
                 envs = {task: suite.make_env(task, options)}
             shown = replace(trial, options=options)
-            recorder = EpisodeRecorder(with_images=True)
+            recorder = EpisodeRecorder()
             record = run_trial(shown, envs[task], policy, adapter, observer=recorder)
             mismatches = compare_outcome(recorded, record) if compared(recorded, record) else []
             on_trial(record, mismatches, recorded)

@@ -78,6 +78,24 @@ class GateDecision:
             return "FAIL"
         return "INCONCLUSIVE" if any(c.inconclusive for c in self.checks) else "PASS"
 
+    def to_json(self) -> str:
+        """The decision as `gate --json` prints it (verdict, checks, warnings)."""
+        import json
+        from dataclasses import asdict
+
+        return json.dumps(
+            {
+                "verdict": self.verdict,
+                "passed": self.passed,
+                "summary": self.summary,
+                "require": self.require,
+                "alpha": self.alpha,
+                "checks": [asdict(c) for c in self.checks],
+                "warnings": list(self.warnings),
+            },
+            indent=2,
+        )
+
     @property
     def summary(self) -> str:
         verdict = self.verdict

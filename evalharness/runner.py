@@ -474,7 +474,6 @@ def prepare(cfg: RunConfig) -> PreparedRun:
     if lerobot is not None:  # served by the LeRobot runtime's interpreter, always
         from evalharness.runtime import get_runtime
 
-        lerobot.check_adapter(cfg.scenario.adapter)
         lerobot.check_trials(cfg.scenario.adapter, cfg.scenario.trials(cfg.repeat))
         if cfg.executor == "ray":
             raise EvalHarnessError(

@@ -68,7 +68,7 @@ def export(
     from evalharness.record.reader import read_run
     from evalharness.replay import check_policy, planned_trials, select
     from evalharness.runtime import get_runtime
-    from evalharness.suites import adapter_runtime, load_adapter
+    from evalharness.suites import load_adapter
 
     if sum((bool(keys), successes, every)) != 1:
         raise EvalHarnessError("choose the trials: one of --trial KEY..., --successes or --all")
@@ -80,7 +80,7 @@ def export(
     runtime = get_runtime("lerobot").require("export --lerobot (LeRobot's dataset writer)")
     run = read_run(run_file)
     adapter = run.info["suite"]["adapter"]
-    if adapter != "metaworld" or adapter_runtime(adapter) is not None:
+    if adapter != "metaworld":
         raise EvalHarnessError(
             f"export --lerobot writes what LeRobot's Meta-World env shows a policy; {run_file}"
             f" is a run of suite adapter {adapter!r}"

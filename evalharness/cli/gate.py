@@ -178,26 +178,7 @@ def gate(
         text += ("\n" if decision.warnings else "") + render_markdown(report)
         write_text(Path(summary_path), text, append=True, what="$GITHUB_STEP_SUMMARY")
     if as_json:
-        import json
-
-        payload = {
-            "verdict": decision.verdict,
-            "passed": decision.passed,
-            "summary": decision.summary,
-            "require": decision.require,
-            "alpha": decision.alpha,
-            "checks": [
-                {
-                    "name": c.name,
-                    "passed": c.passed,
-                    "inconclusive": c.inconclusive,
-                    "reason": c.reason,
-                }
-                for c in decision.checks
-            ],
-            "warnings": list(decision.warnings),
-        }
-        click.echo(json.dumps(payload, indent=2))
+        click.echo(decision.to_json())
         return 0 if decision.passed else 1
     click.echo(decision.summary)
     for check in decision.checks:

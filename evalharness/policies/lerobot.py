@@ -46,7 +46,7 @@ from evalharness.policies.lerobot_dir import METAWORLD_STATE_DIM, LeRobotDir, pa
 # threads: whatever may draw from it (building a policy initialises weights with it before
 # loading them; select_action samples noise) holds this lock, else one trial draws from another
 # trial's state, or a second copy being built draws from the first one's trial
-_GLOBAL_GENERATOR = threading.RLock()
+_GLOBAL_GENERATOR = threading.Lock()
 
 
 def lerobot_versions() -> dict[str, str]:
@@ -129,10 +129,6 @@ class LeRobotPolicy:
             env_cfg=env_cfg, policy_cfg=self.cfg
         )
         self._adapter = adapter
-
-    @property
-    def identity(self) -> dict[str, Any]:
-        return {"lerobot_type": self.dir.type, "versions": lerobot_versions()}
 
     def validate(self, adapter: str, tasks: tuple[str, ...]) -> None:
         self.dir.check_adapter(adapter)

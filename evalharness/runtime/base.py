@@ -198,12 +198,15 @@ main()
 """
 
 
-def cli_command(runtime: Runtime, args: list[str]) -> list[str]:
-    """The command line of `evalharness ARGS` run by the runtime's interpreter."""
+def _package_dir() -> str:
     import evalharness
 
-    package = str(Path(evalharness.__file__).resolve().parent)
-    return [str(runtime.python), "-I", "-c", CLI_BOOT, package, *args]
+    return str(Path(evalharness.__file__).resolve().parent)
+
+
+def cli_command(runtime: Runtime, args: list[str]) -> list[str]:
+    """The command line of `evalharness ARGS` run by the runtime's interpreter."""
+    return [str(runtime.python), "-I", "-c", CLI_BOOT, _package_dir(), *args]
 
 
 MODULE_BOOT = CLI_BOOT.replace(
@@ -216,7 +219,4 @@ MODULE_BOOT = CLI_BOOT.replace(
 def module_command(runtime: Runtime, entry: str, args: list[str]) -> list[str]:
     """The command line of `module:function(args)` in the runtime's interpreter (this package
     loaded from its own directory, as `cli_command`)."""
-    import evalharness
-
-    package = str(Path(evalharness.__file__).resolve().parent)
-    return [str(runtime.python), "-I", "-c", MODULE_BOOT, package, entry, *args]
+    return [str(runtime.python), "-I", "-c", MODULE_BOOT, _package_dir(), entry, *args]
