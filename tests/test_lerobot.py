@@ -493,3 +493,21 @@ def test_sweep_and_variance_take_lerobot_policies(lerobot, cli, tmp_path):
     assert len(runs) == 2 and all(
         read_run(p).info["policy"]["spec"] == f"lerobot:{lerobot['last']}" for p in runs
     )
+
+
+def test_export_leaves_out_error_trials_and_says_so(lerobot, cli, tmp_path):
+    """`export --all` of a run with an error trial writes the others and says how many it
+    left out (an error's steps stop at the fault: no episode)."""
+    faulty = f"{ROOT / 'tests' / 'fault_policies.py'}:Raise"
+    res = cli("run", "--policy", faulty, "--policy-arg", 'task="drawer-close-v3"',
+              "--policy-arg", "episode=0", "--policy-arg", "trial=0", "--suite",
+              str(lerobot["work"] / "eval.toml"), "--tasks", "drawer-close-v3", "--episodes",
+              "1", "--max-error-rate", "1", "-o", "run.mcap", "--quiet", cwd=tmp_path)  # fmt: skip
+    assert res.returncode == 0, res.stderr
+    statuses = sorted(read_run(tmp_path / "run.mcap").trials["status"])
+    assert statuses == ["error", "ok"]
+    out = cli("export", "run.mcap", "--lerobot", "ds", "--all", "--camera-size", "64",
+              cwd=tmp_path)  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    assert "skipping 1 trials recorded as error or timeout" in out.stderr
+    assert out.stdout.startswith("1 episodes, 24 frames")
