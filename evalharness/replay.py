@@ -41,6 +41,8 @@ REPLAY_METADATA = "evalharness.replay"
 MISMATCH_EXIT = 4
 COMPARED = ("status", "success", "steps", "stages")
 MAX_ENVS = 4  # envs a replay keeps open (one per task and options)
+# a camera every task of the adapter has (the report's replay commands, `--video`'s default)
+REPLAY_CAMERA = {"metaworld": "corner", "robosuite": "agentview", "libero": "agentview"}
 REPLAY_CHUNK = 1 << 20  # bytes per chunk of a replay file
 
 
@@ -61,6 +63,8 @@ class ReplayResult:
     mismatches: list[Mismatch] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
     not_compared: list[str] = field(default_factory=list)  # keys, see `compared`
+    videos: list[Path] = field(default_factory=list)  # with `video_dir`
+    action_dim: int = 0  # the largest action replayed
 
 
 def select(
@@ -210,6 +214,7 @@ def replay(
     needs_images: bool = True,
     token: str | None = None,
     policy_args: Mapping[str, Any] | None = None,
+    video_dir: Path | None = None,
 ) -> ReplayResult:
     """Replay `chosen` (recorded trials of `run`, in `plan`: `planned_trials(run)`) with
     `policy` on `suite`, writing `out`. With `runtime` (an installed `evalharness.runtime`
@@ -218,7 +223,8 @@ def replay(
     `token`; "openpi:HOST:PORT" with its `policy_args`) and the child streams every channel
     message back to be written here;
     `needs_images` (the policy reads cameras) decides, as in `run`, whether the runtime's env
-    renders them. `on_trial(record, mismatches, recorded)` after each trial."""
+    renders them. With `video_dir`, an mp4 per trial and camera goes there (`replay_video`).
+    `on_trial(record, mismatches, recorded)` after each trial."""
     from evalharness.record.reader import trial_key_string
     from evalharness.record.writer import RunWriter
 
@@ -226,7 +232,12 @@ def replay(
     # chunks of REPLAY_CHUNK bytes (a run file's are one per trial, for durability; a replay's
     # thousands of step messages would otherwise be as many chunks, and an index as large)
     with RunWriter(out, info, run.scenario_text, run.manifest, chunk_size=REPLAY_CHUNK) as writer:
-        channels = Channels(writer, camera_size)
+        video = None
+        if video_dir is not None:
+            from evalharness.replay_video import VideoSink
+
+            video = VideoSink(video_dir)
+        channels = Channels(writer, camera_size, video)
 
         def finish(recorded: Mapping[str, Any], record: TrialRecord, start: int, end: int) -> None:
             key = trial_key_string(recorded)
@@ -246,6 +257,8 @@ def replay(
                 result.not_compared.append(key)
                 verdict = f"not compared: {not_compared_reason(recorded)}"
             channels.log(end, f"{key}: {record.status}, success={record.success}; {verdict}")
+            if video is not None:
+                result.videos += video.finish(key, record.status, record.success)
             # stamped at the trial's start: while a trial plays, a viewer shows its record
             writer.write(record, log_time=start)
             result.replayed.append(record)
@@ -280,6 +293,9 @@ def replay(
                     finish,
                 )
         finally:
+            result.action_dim = channels.action_dim
+            if video is not None:
+                video.abandon()  # a trial cut short: no video of it
             writer.add_metadata(
                 REPLAY_METADATA,
                 {
@@ -362,7 +378,7 @@ def _replay_in_runtime(
     sends back ("message", topic, schema, t, data) for every channel message, ("trial", index,
     record, start_ns, end_ns) after each trial, ("error", text) for a user error, ("failed",
     text) when the simulator or the policy client broke, or ("done",): a local pipe between
-    two of our own processes."""
+    two of our own processes; camera frames come as ("image", topic, t, pixels)."""
     import multiprocessing as mp
 
     from evalharness.executors.runtime_worker import RuntimeProcess
@@ -402,6 +418,8 @@ def _replay_in_runtime(
             kind = message[0]
             if kind == "message":
                 channels.message(*message[1:])
+            elif kind == "image":  # raw pixels: encoded here, to JPEG and to the video
+                channels.image(*message[1:])
             elif kind == "trial":
                 _, index, record, start, end = message
                 finish(chosen[index], record, start, end)
@@ -445,6 +463,9 @@ class _Forward(Channels):
 
     def message(self, topic: str, schema: str, t: int, data: Mapping[str, Any]) -> None:
         self.conn.send(("message", topic, schema, t, dict(data)))
+
+    def image(self, topic: str, t: int, pixels: Any) -> None:
+        self.conn.send(("image", topic, t, pixels))
 
 
 def runtime_child(fd: int) -> None:

@@ -17,6 +17,7 @@ import numpy as np
 
 if TYPE_CHECKING:  # the writer needs mcap, which a runtime may lack
     from evalharness.record.writer import RunWriter
+    from evalharness.replay_video import VideoSink
 
 _TIME = {  # as Foxglove's time (uint32 seconds and nanoseconds)
     "type": "object",
@@ -82,6 +83,7 @@ class Recorder:
         self.success = False
         self.last_ns = base_ns
         self.renderers: dict[str, Any] = {}
+        self.scene: Any = None  # replay_scene.SceneBuilder of the trial's model
 
     def now(self, step: int) -> int:
         if self.mujoco is not None:
@@ -92,9 +94,16 @@ class Recorder:
         if self.mujoco is not None:  # after the reset: an env may build a new simulator in it
             self.mujoco = self.env.mujoco()
             self.t0 = float(self.mujoco[1].time)
+            from evalharness.replay_scene import SceneBuilder
+
+            self.scene = SceneBuilder(*self.mujoco)
         self.stages = dict.fromkeys(self.env.stage_names, False)
         t = self.now(0)
         self.out.log(t, f"{self.key}: {self.env.instruction}")
+        if self.scene is not None:  # the whole scene, once per trial (its poses every step)
+            self.out.message(
+                "/replay/scene", "foxglove.SceneUpdate", t, self.scene.update(stamp(t))
+            )
         self._observe(t, 0, obs)
         self._stages(t, 0)
 
@@ -132,8 +141,9 @@ class Recorder:
             arr = np.asarray(value)
             if arr.dtype.kind in "fiub" and arr.ndim <= 1:
                 self.out.values(f"/replay/obs/{name}", t, step, arr.reshape(-1))
+        transforms = []
         poses = getattr(self.env, "poses", None)
-        if callable(poses):
+        if callable(poses):  # the adapter's named poses (hand, object, goal)
             transforms = [
                 {
                     "timestamp": stamp(t),
@@ -146,6 +156,9 @@ class Recorder:
                 # a pose with NaN or inf is left out at that step (JSON has no such number)
                 if np.all(np.isfinite(pos)) and np.all(np.isfinite(quat))
             ]
+        if self.scene is not None and self.mujoco is not None:  # the frames the scene draws in
+            transforms += self.scene.transforms(self.mujoco[1], stamp(t))
+        if transforms or callable(poses):
             self.out.message(
                 "/replay/tf", "foxglove.FrameTransforms", t, {"transforms": transforms}
             )
@@ -177,19 +190,24 @@ _FAST = ("mjRND_SHADOW", "mjRND_REFLECTION", "mjRND_SKYBOX")
 class Channels:
     """The replay file's extra channels on a RunWriter."""
 
-    def __init__(self, writer: RunWriter, size: int) -> None:
-        self.writer, self.size = writer, size
+    def __init__(self, writer: RunWriter, size: int, video: VideoSink | None = None) -> None:
+        self.writer, self.size, self.video = writer, size, video
         self.ids: dict[str, int] = {}
         self.schemas: dict[str, int] = {}
+        self.action_dim = 0  # the largest action written (the layout plots that many)
 
     def message(self, topic: str, schema: str, t: int, data: Mapping[str, Any]) -> None:
+        if topic == "/replay/action":
+            self.action_dim = max(self.action_dim, len(data["values"]))
         channel = self.ids.get(topic)
         if channel is None:
             if schema not in self.schemas:
                 self.schemas[schema] = self.writer.register_schema(schema, SCHEMAS[schema])
             channel = self.ids[topic] = self.writer.register_channel(topic, self.schemas[schema])
         # never a NaN or Infinity literal: that is not JSON, and viewers refuse the message
-        self.writer.add_message(channel, t, json.dumps(data, allow_nan=False).encode())
+        self.writer.add_message(
+            channel, t, json.dumps(data, allow_nan=False, separators=(",", ":")).encode()
+        )
 
     def values(self, topic: str, t: int, step: int, values: Any) -> None:
         vals = [float(v) if math.isfinite(float(v)) else None for v in np.asarray(values).ravel()]
@@ -214,6 +232,9 @@ class Channels:
 
     def image(self, topic: str, t: int, pixels: np.ndarray) -> None:
         from PIL import Image
+
+        if self.video is not None:  # the same frame, into the trial's mp4
+            self.video.frame(topic.rsplit("/", 1)[-1], t, pixels)
 
         buf = io.BytesIO()
         Image.fromarray(pixels).save(buf, format="JPEG", quality=90)

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import pytest
 from conftest import ROOT, run_cli
+from scene_check import check_replay_scene
 
 from evalharness.record.reader import read_run
 from evalharness.runtime import get_runtime
@@ -149,10 +150,22 @@ def test_committed_libero_trials_replay_with_poses_and_cameras(runtime, tmp_path
     out = tmp_path / "libero-replay.mcap"
     proc = run_cli(
         "replay", str(committed), "--trial", keys[0], "-o", str(out),
-        "--cameras", "agentview", "--camera-size", "32",
+        "--cameras", "agentview", "--camera-size", "32", "--video", str(tmp_path / "videos"),
     )  # fmt: skip
     assert proc.returncode == 0, proc.stderr
     assert "replayed 1 trials: all reproduced" in proc.stdout
+    # the whole scene, as MuJoCo draws it in a fresh LIBERO env fed the recorded actions
+    # (tests/scene_check.py, the simulator's side in the runtime's interpreter)
+    run = read_run(committed)
+    scenario = tmp_path / "libero-object.toml"
+    scenario.write_text(run.scenario_text)
+    over = run.info["suite"].get("overrides", {})
+    checked = check_replay_scene(
+        out, keys[0], scenario, over, "libero", str(runtime.python), runtime.environ()
+    )
+    assert checked["entities"] > 10  # the robot's links, the table, the basket, the objects
+    (video,) = (tmp_path / "videos").glob("*.mp4")
+    assert video.name == f"{keys[0].replace('/', '_')}-agentview-failure.mp4"
     recorded = recorded.loc[keys[:1]]
     replayed = read_run(out).trials.set_index("key").loc[keys[:1]]
     for name in ("status", "success", "steps", "stage.approach", "stage.grasped", "stage.lifted"):
@@ -172,6 +185,12 @@ def test_committed_libero_trials_replay_with_poses_and_cameras(runtime, tmp_path
     image = json.loads(message.data)
     assert schema == "foxglove.CompressedImage" and image["format"] == "jpeg"
     assert Image.open(io.BytesIO(base64.b64decode(image["data"]))).size == (32, 32)
+    import av
+
+    with av.open(str(video)) as container:  # the trial's frames at LIBERO's 20 Hz
+        stream = container.streams.video[0]
+        assert stream.average_rate == 20
+        assert sum(1 for _ in container.decode(stream)) == steps + 1
 
 
 def test_task_table_and_initial_states_match_the_installed_libero(runtime):

@@ -382,6 +382,14 @@ def _bad_invocations(tmp_path):
             ["replay", str(good), "--all", "-o", str(good)],
             ["replay", str(good), "--all", "-o", str(tmp_path / "r.mcap"), "--cameras", ","],
             ["replay", str(good), "--all"],
+            ["replay", str(good), "--all", "--video", str(tmp_path / "v"), "--camera-size", "31"],
+        ],
+        "view": [
+            ["view", str(tmp_path / "missing.mcap")],
+            ["view", str(tmp_path)],
+            ["view", str(notmcap)],
+            ["view", str(good), "--port", "70000"],
+            ["view", str(good), "--host", "192.0.2.1"],  # not an address of this machine
         ],
         "export": [
             ["export", str(good), "--all"],

@@ -233,7 +233,8 @@ def test_every_replay_message_is_strictly_valid_and_nan_is_null(tmp_path, cli):
                 trials.append(message.log_time)
             elif channel.topic == "/replay/action" and data["step"] == 1:
                 starts.setdefault(len(starts), message.log_time)
-    assert {"foxglove.Log", "foxglove.FrameTransforms", "evalharness.Values"} <= seen
+    assert {"foxglove.Log", "foxglove.FrameTransforms", "foxglove.SceneUpdate"} <= seen
+    assert "evalharness.Values" in seen
     n = len(read_run(tmp_path / "run.mcap").trials)
     assert len(trials) == len(starts) == n >= 2
     for i in range(n):  # each record at or before its trial's first action: at the start

@@ -66,6 +66,7 @@ _COMMANDS = {
     "sweep": ("evalharness.cli.studies:sweep", "Scan checkpoints; confirm the best on new seeds."),
     "variance": ("evalharness.cli.studies:variance", "Spread of success over repeated runs."),
     "replay": ("evalharness.cli.replay:replay", "Re-run recorded trials; record every step."),
+    "view": ("evalharness.cli.view:view", "Serve a run or replay file to Foxglove in a browser."),
     "record": ("evalharness.cli.record:record", "Record real-robot trials (operator or CSV)."),
     "serve": ("evalharness.cli.serve:serve", "Serve one policy to simulator workers (network)."),
     "train": ("evalharness.cli.train:train", "Train a reference learned policy (needs torch)."),

@@ -47,12 +47,26 @@ from evalharness.cli.options import AliasedOption
     "out",
     cls=AliasedOption,
     hidden_aliases=("--out",),
-    required=True,
+    default=None,
     type=click.Path(dir_okay=False, path_type=Path),
     metavar="REPLAY.mcap",
-    help="Replay file to write (its directory is created).",
+    help="Replay file to write (its directory is created); with --video and without -o,"
+    " DIR/replay.mcap.",
 )
-@click.option("--force", is_flag=True, help="Overwrite an existing replay file.")
+@click.option(
+    "--video",
+    "video_dir",
+    default=None,
+    type=click.Path(file_okay=False, path_type=Path),
+    metavar="DIR",
+    help="Also write an mp4 per trial and camera to DIR (H.264, upright, at the control rate),"
+    " named SUITE_TASK_EPISODE_TRIAL-CAMERA-OUTCOME.mp4; the camera is the suite's default"
+    " (corner for Meta-World, agentview for robosuite and LIBERO) unless --cameras names"
+    " others (needs the replay extra: PyAV).",
+)
+@click.option(
+    "--force", is_flag=True, help="Overwrite an existing replay file and videos of the same trials."
+)
 @click.option(
     "--checkpoint",
     default=None,
@@ -88,14 +102,15 @@ from evalharness.cli.options import AliasedOption
     type=click.IntRange(16, 2048),
     default=128,
     show_default=True,
-    help="Camera frame width and height in pixels.",
+    help="Camera frame width and height in pixels (even with --video).",
 )
 def replay(
     run_file: Path,
     keys: tuple[str, ...],
     failures: bool,
     every: bool,
-    out: Path,
+    out: Path | None,
+    video_dir: Path | None,
     force: bool,
     checkpoint: str | None,
     policy_spec: str | None,
@@ -105,9 +120,11 @@ def replay(
 ) -> None:
     """Re-execute trials of RUN.mcap from what it records (scenario, seeds, policy, checkpoint
     and its digest), check that each replayed outcome (status, success, steps, stages) is the
-    recorded one, and write REPLAY.mcap with every step for Foxglove / Lichtblick: actions,
-    observations, poses (foxglove.FrameTransforms), stage flags, the instruction and, with
-    --cameras, camera frames (foxglove.CompressedImage), on simulation time.
+    recorded one, and write REPLAY.mcap with every step for Foxglove / Lichtblick: the whole
+    scene (foxglove.SceneUpdate from the MuJoCo model) and the poses of its bodies
+    (foxglove.FrameTransforms), actions, observations, stage flags, the instruction and, with
+    --cameras, camera frames (foxglove.CompressedImage), on simulation time; beside it
+    REPLAY.layout.json, a Foxglove layout for it (3D, camera, log, action plot, trial record).
 
     Exit code 4 when a replayed outcome differs from the recorded one (each difference is
     listed): the trial is not reproducible with this code and machine. A trial recorded as
@@ -117,6 +134,11 @@ def replay(
 
     if sum((bool(keys), failures, every)) != 1:
         raise EvalHarnessError("choose the trials: one of --trial KEY..., --failures or --all")
+    if out is None and video_dir is None:
+        raise EvalHarnessError("choose where to write: -o REPLAY.mcap, --video DIR, or both")
+    if out is None:
+        assert video_dir is not None
+        out = video_dir / "replay.mcap"
     if out.exists() and not force:
         raise EvalHarnessError(f"{out} already exists; --force overwrites it")
     if out.resolve() == run_file.resolve():
@@ -124,6 +146,18 @@ def replay(
     camera_names = [c.strip() for c in (cameras or "").split(",") if c.strip()]
     if cameras is not None and not camera_names:
         raise EvalHarnessError("--cameras needs at least one camera name")
+    if video_dir is not None:
+        try:
+            import av  # noqa: F401  (the encoder)
+        except ImportError:
+            raise EvalHarnessError(
+                "--video needs PyAV, in the replay extra: .venv/bin/pip install -e '.[replay]'"
+                " in a clone of evalharness (or pip install av)"
+            ) from None
+        if camera_size % 2:
+            raise EvalHarnessError(
+                f"--video needs an even --camera-size (H.264 in yuv420p), got {camera_size}"
+            )
     if camera_names:
         os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -131,6 +165,7 @@ def replay(
     from evalharness.policies.loader import build_policy, close_quietly, policy_identity
     from evalharness.record.reader import read_run
     from evalharness.replay import (
+        REPLAY_CAMERA,
         ReplayMismatch,
         check_policy,
         compared,
@@ -160,10 +195,18 @@ def replay(
             import PIL  # noqa: F401  (JPEG encoding)
         except ImportError:
             raise EvalHarnessError(
-                "--cameras needs Pillow: pip install 'evalharness[replay]'"
+                "--cameras needs Pillow, in the replay extra: .venv/bin/pip install -e"
+                " '.[replay]' in a clone of evalharness (or pip install pillow)"
             ) from None
     plan = planned_trials(run)  # the scenario rebuilds the recorded trial set, before any work
     chosen = select(run, plan, keys, failures, every)
+    if video_dir is not None and not camera_names:
+        if adapter not in REPLAY_CAMERA:
+            raise EvalHarnessError(f"--video: name the cameras of a {adapter} suite (--cameras)")
+        camera_names = [REPLAY_CAMERA[adapter]]
+        os.environ.setdefault("MUJOCO_GL", "egl")
+    if video_dir is not None and not force:
+        _refuse_existing_videos(video_dir, chosen, camera_names)
     if any(t.options.get("camera_obs") for t in plan.values()):
         os.environ.setdefault("MUJOCO_GL", "egl")  # as `run`: observations render offscreen
     if not chosen:
@@ -266,6 +309,8 @@ def replay(
             click.echo(f"warning: {warning}", err=True)
         suite = None if runtime is not None else load_adapter(run.info["suite"]["adapter"])
         ensure_dir(out.parent)
+        if video_dir is not None:
+            ensure_dir(video_dir)
         info = {
             **run.info,
             "replay": {
@@ -310,12 +355,16 @@ def replay(
             needs_images=needs_images,
             token=served[1] if served is not None else None,
             policy_args=dict(recorded.get("args") or {}) if openpi else {},
+            video_dir=video_dir,
         )
     finally:
         if policy is not None:
             close_quietly(policy)
         if service is not None:
             service.stop()
+    from evalharness.foxglove_layout import write_layout
+
+    layout = write_layout(out, adapter, camera_names, result.action_dim)
     n = len(result.replayed)
     if result.mismatches:
         bad = len({m.key for m in result.mismatches})
@@ -330,7 +379,7 @@ def replay(
             ),
             [str(m) for m in result.mismatches],
         )
-    channels = "actions, observations, poses, stages" + (", cameras" if camera_names else "")
+    channels = "scene, actions, observations, poses, stages" + (", cameras" if camera_names else "")
     skipped = len(result.not_compared)
     verdict = (
         "all reproduced"
@@ -338,3 +387,26 @@ def replay(
         else f"{n - skipped} reproduced, {skipped} not compared (an error or a timeout)"
     )
     click.echo(f"replayed {n} trials: {verdict}; wrote {out} ({channels})")
+    click.echo(
+        f"Foxglove: open {out}, then Layouts > Import from file > {layout};"
+        f" or from a browser: evalharness view {out}"
+    )
+    if video_dir is not None:
+        click.echo(f"wrote {len(result.videos)} videos to {video_dir}")
+
+
+def _refuse_existing_videos(
+    directory: Path, chosen: list[dict[str, Any]], cameras: list[str]
+) -> None:
+    """A video of a chosen trial and camera already in DIR (whatever its outcome) needs
+    --force: the new one would stand beside it, or replace it."""
+    from evalharness.errors import EvalHarnessError
+    from evalharness.record.reader import trial_key_string
+    from evalharness.replay_video import video_name
+
+    for recorded in chosen:
+        for camera in cameras:
+            stem = video_name(trial_key_string(recorded), camera, "")[: -len(".mp4")]
+            found = sorted(directory.glob(f"{stem}*.mp4"))
+            if found:
+                raise EvalHarnessError(f"{found[0]} already exists; --force overwrites it")
