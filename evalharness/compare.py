@@ -25,6 +25,7 @@ from evalharness.stats.clustered import (
     sign_flip,
     sign_flip_min_p,
 )
+from evalharness.stats.confseq import DIFF_METHOD, RATE_METHOD, difference_bounds, rate_bounds
 from evalharness.stats.intervals import Interval, tango, wilson
 from evalharness.stats.mcnemar import DEFAULT_THRESHOLD, McNemarResult, mcnemar, smallest_p
 from evalharness.stats.multiplicity import holm
@@ -302,12 +303,15 @@ class StageTest:
         earlier one" (unconditional; the last entry is success, i.e. overall).
     chain: (stage, n_pairs, rate_base, rate_other, McNemarResult): the stage given the previous
         one, over the pairs in which both runs reached the previous stage (the conditional
-        chain, tested on the pairs where the question is asked of both)."""
+        chain, tested on the pairs where the question is asked of both).
+    sequential: the other run stopped sequentially, so these fixed-n p values are not valid
+        (the reports print "not valid (sequential run)" instead)."""
 
     run: str
     n: int
     reached: tuple[tuple[str, float, float, McNemarResult], ...]
     chain: tuple[tuple[str, int, float, float, McNemarResult], ...]
+    sequential: bool = False
 
 
 def stage_tests(
@@ -432,6 +436,8 @@ def compare_runs(
         pairing = pair_runs(baseline, run, allow_partial or decision is not None, errors)
         opts = TableOptions(method, threshold, confidence=1 - alpha, inference=inference)
         comparison = compare_pairing(pairing, run.label, opts)
+        if decision is not None:  # its n was not fixed: anytime-valid intervals only
+            comparison = anytime_valid(comparison, 1 - alpha)
         comparisons.append(
             replace(comparison, sequential=decision, noise=noise_note(baseline, run))
         )
@@ -441,7 +447,7 @@ def compare_runs(
     for comparison in comparisons if names else []:
         test = stage_tests(comparison.pairing, names, comparison.run, method, threshold)
         if test is not None:
-            tests.append(test)
+            tests.append(replace(test, sequential=comparison.sequential is not None))
     if names and comparisons:
         keys = comparisons[0].pairing.frame["key"]
         for run in (baseline, *others):
@@ -454,6 +460,29 @@ def compare_runs(
                 stages.append(row)
     return CompareReport(
         baseline, tuple(comparisons), tuple(others), tuple(stages), alpha, inference, tuple(tests)
+    )
+
+
+def _confidence_sequences(t: TableResult, confidence: float) -> TableResult:
+    alpha, n = 1 - confidence, t.n
+    share = 1 / n if n else float("nan")
+    rates = []
+    for successes in (t.a + t.b, t.a + t.c):
+        low, high = rate_bounds(successes, n, alpha)
+        rates.append(Interval(successes * share, float(low), float(high), confidence, RATE_METHOD))
+    low, high = difference_bounds(n, t.b + t.c, t.b, alpha)
+    diff = Interval((t.c - t.b) * share, float(low), float(high), confidence, DIFF_METHOD)
+    return replace(t, rate_base=rates[0], rate_other=rates[1], diff=diff)
+
+
+def anytime_valid(comparison: Comparison, confidence: float) -> Comparison:
+    """The comparison of a sequential run with its fixed-n intervals (Wilson, Tango,
+    cluster-robust) replaced by the anytime-valid confidence sequences of `stats.confseq` at
+    the recorded table: every rate, and the difference other - baseline."""
+    return replace(
+        comparison,
+        tasks=tuple(_confidence_sequences(t, confidence) for t in comparison.tasks),
+        pooled=_confidence_sequences(comparison.pooled, confidence),
     )
 
 
@@ -483,7 +512,12 @@ def report_warnings(report: CompareReport) -> list[str]:
         if c.sequential is not None:
             out.append(
                 f"run {run.label} stopped sequentially: its fixed-n p values are not valid"
-                " (the sample size was not fixed); the decision is the e-process's"
+                " (the sample size was not fixed); the decision is the "
+                + (
+                    "group-sequential test's"
+                    if c.sequential.get("design") == "group-sequential"
+                    else "e-process's"
+                )
             )
         if p.dropped_base or p.dropped_other:
             why = "not run by the sequential run" if c.sequential else "--allow-partial"

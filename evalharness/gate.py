@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 from evalharness.compare import QUESTIONS, Comparison, TableResult
 from evalharness.stats.clustered import cluster_robust_difference, sign_flip, sign_flip_min_p
@@ -441,12 +442,18 @@ def _decide_sequential(
     allow_inconclusive: bool = False,
 ) -> GateDecision:
     """A candidate that stopped sequentially: the gate's verdict is the e-process's decision
-    (at the run's own alpha), never a fixed-n p value. Stopped without evidence either way
-    (the budget, or every planned trial) is INCONCLUSIVE."""
+    (at the run's own alpha, of its design and sidedness), never a fixed-n p value. Stopped
+    without evidence either way (the budget, or every planned trial) is INCONCLUSIVE. A
+    one-sided run answers the no-regression question only."""
     from evalharness.sequential import describe
 
     seq = comparison.sequential
     assert seq is not None
+    if seq.get("alternative") == "one-sided" and require == "improvement":
+        raise ValueError(
+            "the candidate's sequential test was one-sided for a regression: it cannot show an"
+            " improvement"
+        )
     worse = seq["decision"] == "rejected" and seq["direction"] == "baseline better"
     better = seq["decision"] == "rejected" and seq["direction"] == "candidate better"
     text = describe(seq)
@@ -465,15 +472,28 @@ def _decide_sequential(
             + ("" if allow_inconclusive else "; --allow-inconclusive passes it"),
             inconclusive=True,
         )
-    warnings = [
-        "the verdict is the sequential e-process's decision: two-sided, on the pooled pairs of"
-        " these scenes",
-        *notes,
-    ]
+    warnings = [sequential_question(seq), *notes]
     if seq["alpha"] != alpha:
         warnings.append(f"the sequential test ran at alpha={seq['alpha']}, not --alpha {alpha}")
     checks = (_infrastructure(comparison, max_error_rate), check)
     return GateDecision(all(c.passed for c in checks), require, alpha, checks, tuple(warnings))
+
+
+def sequential_question(seq: dict[str, Any]) -> str:
+    """Which question a sequential candidate's verdict answers, in words."""
+    design = seq.get("design", "mixture")
+    test = (
+        "group-sequential test's decision (at its looks)"
+        if design == "group-sequential"
+        else f"sequential e-process's decision ({design})"
+    )
+    question = (
+        "one-sided, is the candidate worse than the baseline? (the question of --require"
+        " no-regression; it cannot show an improvement)"
+        if seq.get("alternative", "two-sided") == "one-sided"
+        else "two-sided, does either policy do better?"
+    )
+    return f"the verdict is the {test}: {question}, on the pooled pairs of these scenes"
 
 
 def junit_xml(decision: GateDecision, suite_name: str = "evalharness.gate") -> str:

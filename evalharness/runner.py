@@ -30,7 +30,7 @@ from evalharness.record.schema import EXECUTION_METADATA, SEQUENTIAL_METADATA
 from evalharness.record.writer import RunWriter, copy_run
 from evalharness.rollout import ERROR, OK, TrialRecord
 from evalharness.scenarios import Scenario, Trial, key_string
-from evalharness.sequential import SequentialMonitor, plan_sequential
+from evalharness.sequential import SequentialDesign, SequentialMonitor, plan_sequential
 from evalharness.service.local import (
     START_TIMEOUT,
     TOKEN_ENV,
@@ -65,6 +65,7 @@ class RunConfig:
     max_wait_ms: float = 0.0
     sequential_against: Path | None = None  # stop early validly (see sequential.py)
     sequential_alpha: float = 0.05
+    sequential_design: SequentialDesign = field(default_factory=SequentialDesign)
     max_trials: int | None = None
     executor: str = "local"  # or "ray" (executors/ray.py)
     ray_address: str | None = None
@@ -643,7 +644,12 @@ def prepare(cfg: RunConfig) -> PreparedRun:
         monitor = None
         if cfg.sequential_against is not None:
             trials, monitor, info["sequential"] = plan_sequential(
-                cfg.scenario, trials, cfg.sequential_against, cfg.sequential_alpha, cfg.max_trials
+                cfg.scenario,
+                trials,
+                cfg.sequential_against,
+                cfg.sequential_alpha,
+                cfg.max_trials,
+                design=cfg.sequential_design,
             )
         previous = _previous(cfg, info)
     except BaseException:

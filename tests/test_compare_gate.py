@@ -1,12 +1,16 @@
 """`evalharness compare` and `gate` on real run files, in real subprocesses."""
 
 import json
+import re
+import shutil
+import subprocess
 import sys
 import xml.etree.ElementTree as ET
 
 import numpy as np
 import pandas as pd
 import pytest
+from conftest import ROOT
 from helpers import SCENARIO, write_run
 
 from evalharness.compare import Pairing, TableOptions, compare_pairing
@@ -67,6 +71,20 @@ def test_compare_json_has_the_documented_fields(runs, cli):
     assert pooled["success_baseline"] > pooled["success_other"]
 
 
+def test_a_tie_of_every_run_is_not_coloured_in_latex(runs, cli, tmp_path):
+    """As on the HTML page: when every run has the same rate on a task, none is 'best'."""
+    import shutil
+
+    same = tmp_path / "same.mcap"
+    shutil.copy(runs["base"], same)
+    proc = cli("compare", str(runs["base"]), str(same), "--format", "latex")
+    assert proc.returncode == 0, proc.stderr
+    body = proc.stdout[proc.stdout.index(r"\midrule") :]
+    assert r"\cellcolor" not in body and r"\textbf" not in body and r"\underline" not in body
+    differ = cli("compare", str(runs["base"]), str(runs["worse"]), "--format", "latex").stdout
+    assert r"\cellcolor{best}" in differ[differ.index(r"\midrule") :]
+
+
 def test_compare_formats(runs, cli, tmp_path):
     table = cli("compare", str(runs["base"]), str(runs["worse"]), str(runs["better"]))
     assert table.returncode == 0 and table.stdout.count("\npooled ") == 2
@@ -85,9 +103,42 @@ def test_compare_formats(runs, cli, tmp_path):
     )
     tex = (tmp_path / "t.tex").read_text()
     assert latex.returncode == 0 and r"\toprule" in tex and r"\bottomrule" in tex
-    better_row = next(line for line in tex.splitlines() if line.startswith("better"))
-    assert r"\textbf{100.0}" in better_row and r"\scriptsize" in better_row
-    assert r"\underline" in next(line for line in tex.splitlines() if line.startswith("base"))
+    # three runs, two tasks and the pooled rate: tasks down the rows, a column per run; a cell
+    # stacks the rate, its interval and (not the baseline) p with p_Holm (not the pooled rate)
+    assert r"Task & base & worse & better \\" in tex
+    rows = [
+        line.removesuffix(r" \\").split(" & ")
+        for line in tex.splitlines()
+        if line.startswith(("reach-v3 & ", "push-v3 & ", "Pooled & "))
+    ]
+    assert [row[0] for row in rows] == ["reach-v3", "push-v3", "Pooled"]
+    cell = re.compile(
+        r"(?:\\cellcolor\{(best|second)\})?\\begin\{tabular\}\[c\]\{@\{\}c@\{\}\}"
+        r"(\\textbf\{|\\underline\{)?\d+\.\d\}?\\\\\{\\scriptsize \[\d+\.\d, \d+\.\d\]\}"
+        r"(?:\\\\\{\\scriptsize \$p\$=[\d.e-]+( \([\d.e-]+\))?\})?\\end\{tabular\}"
+    )
+    for row in rows:
+        for run, text in enumerate(row[1:]):
+            match = cell.fullmatch(text)
+            assert match, text
+            assert match.group(1, 2) in (
+                (None, None),
+                ("best", r"\textbf{"),
+                ("second", r"\underline{"),
+            )
+            assert ("$p$=" in text) == (run > 0), text
+            assert (match.group(3) is not None) == (run > 0 and row[0] != "Pooled"), text
+    assert all(r"\cellcolor{best}\begin{tabular}[c]{@{}c@{}}\textbf{100.0}" in r[3] for r in rows)
+    assert any(r"\cellcolor{second}" in r[1] for r in rows)
+    caption = tex[tex.index(r"\caption{") :]
+    for words in (
+        r"95\% Wilson interval below it",
+        "best rate in bold on green, the second underlined on yellow",
+        "paired McNemar tests",
+        r"and in brackets $p_{Holm}$, Holm-adjusted across tasks",
+        "they answer these scenes",
+    ):
+        assert words in caption, words
     html = cli("compare", str(runs["base"]), str(runs["worse"]), "--format", "html")
     # the comparison, the highlighted results, the stages and the stage tests; the provenance
     assert html.returncode == 0 and html.stdout.count("<table>") == 4
@@ -348,3 +399,93 @@ def test_a_holm_p_that_cannot_reach_alpha_is_a_dash_the_legend_explains(runs, cl
         cli("compare", str(runs["base"]), str(runs["same"]), "--format", "json").stdout
     )
     assert data["comparisons"][0]["tasks"][0]["p_holm"] == 1.0
+
+
+# -- the LaTeX table, compiled: it must fit a page ---------------------------------------------
+
+MT10 = (ROOT / "scenarios" / "metaworld-mt10.toml").read_text()
+PDFLATEX_SETUP = (
+    "pdflatex is part of the test setup (the README's test command installs it): apt-get install"
+    " -y --no-install-recommends texlive-latex-base texlive-latex-recommended"
+)
+
+
+def compile_latex(table: str, tmp_path) -> dict[str, float | str]:
+    """Compile `table` in a plain a4 article with only the preamble lines its header comment
+    names; return LaTeX's own measures (pt) of its tabular as set (width, height), of the
+    tabular as placed, scaled or not (placed), of the page's text area, and the log."""
+    pdflatex = shutil.which("pdflatex")
+    assert pdflatex, PDFLATEX_SETUP
+    preamble = [line[1:].strip() for line in table.splitlines() if line.startswith("%   \\")]
+    tabular = table[table.index(r"\begin{tabular}") : table.rindex(r"\end{tabular}") + 13]
+    placed = table[table.index(r"\resizebox") : table.rindex(r"\end{tabular}}") + 14]
+    document = "\n".join(
+        [
+            r"\documentclass[a4paper]{article}",
+            *preamble,
+            r"\newsavebox\settable",
+            r"\newsavebox\placedtable",
+            r"\begin{document}",
+            r"\sbox\settable{" + tabular + "}",
+            r"\sbox\placedtable{" + placed + "}",
+            r"\typeout{MEASURED width=\the\wd\settable}",
+            r"\typeout{MEASURED height=\the\dimexpr\ht\settable+\dp\settable\relax}",
+            r"\typeout{MEASURED placed=\the\wd\placedtable}",
+            r"\typeout{MEASURED textwidth=\the\textwidth}",
+            r"\typeout{MEASURED textheight=\the\textheight}",
+            table,
+            r"\end{document}",
+            "",
+        ]
+    )
+    (tmp_path / "doc.tex").write_text(document)
+    proc = subprocess.run(
+        [pdflatex, "-halt-on-error", "-interaction=nonstopmode", "doc.tex"],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    log = (tmp_path / "doc.log").read_text(errors="replace")
+    assert proc.returncode == 0, log[-3000:]
+    found = dict(re.findall(r"^MEASURED (\w+)=([\d.]+)pt$", log, re.M))
+    return {**{k: float(v) for k, v in found.items()}, "log": log}
+
+
+@pytest.mark.parametrize(
+    ("tasks", "rates", "rows", "scaled"),
+    [
+        (10, [0.9, 0.5, 1.0], "tasks", False),  # MT10 and three runs: tasks down the rows
+        (2, [0.9, 0.5, 1.0, 0.8], "runs", False),  # more runs than rows: runs down the rows
+        (10, [0.9, 0.5, 1.0, 0.8, 0.7, 0.6], "tasks", True),  # too wide: scaled to the line
+    ],
+)
+def test_the_latex_table_compiles_and_fits_the_page(tmp_path, cli, tasks, rates, rows, scaled):
+    """pdflatex measures the table in a plain a4 article: its natural width fits the text
+    width for MT10 and three runs (the former layout, runs down the rows and a column per
+    task, was 1978pt wide against 345pt), one too wide is scaled down to it, and none
+    overflows the margin or the page."""
+    kept = MT10.replace("episodes = 10", "episodes = 3").replace("trials = 5", "trials = 4")
+    kept = kept.replace('"push-v3"', "'push_v3 {#%&$~^<|>}\\'")  # every character TeX reads
+    scenario = "[[tasks]]".join(kept.split("[[tasks]]")[: tasks + 1])
+    paths = [
+        str(make(tmp_path / f"run_{i}.mcap", rate, seed=i, scenario_text=scenario))
+        for i, rate in enumerate(rates)
+    ]
+    shown = cli("compare", *paths, "--format", "latex")
+    assert shown.returncode == 0, shown.stderr
+    table = shown.stdout
+    measured = compile_latex(table, tmp_path)
+    log = measured["log"]
+    assert "Overfull \\hbox" not in log and "Float too large" not in log, log[-3000:]
+    width, line = measured["width"], measured["textwidth"]
+    assert (width > line) == scaled, measured  # MT10 and three runs fit as they are set
+    assert measured["placed"] == pytest.approx(line if scaled else width, abs=0.05), measured
+    assert measured["height"] <= 0.8 * measured["textheight"], measured  # room for the caption
+    first = table[table.index(r"\midrule") :].splitlines()[1]
+    assert first.startswith("reach-v3 &" if rows == "tasks" else r"run\_0 &"), first
+    assert ("\\midrule\nPooled & " in table) == (rows == "tasks")
+    assert (
+        r"push\_v3 \{\#\%\&\$\textasciitilde{}\textasciicircum{}\textless{}\textbar{}"
+        r"\textgreater{}\}\textbackslash{}" in table
+    )

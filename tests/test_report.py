@@ -124,6 +124,7 @@ def test_the_page_renders_without_console_errors_and_holds_every_section(page):
     for key in failed:
         assert f"--trial {key}" in text
     assert "--cameras corner" in text and "the corner camera" in text  # what Foxglove shows
+    assert "--video videos" in text  # and an mp4 of each failure
     # self-contained: nothing loaded from anywhere
     assert not re.search(r"(src|href)=['\"]?(https?:|//)", html.read_text())
     assert "<script" not in html.read_text()
@@ -141,9 +142,14 @@ def test_a_listed_replay_command_reproduces_its_trial(page, tmp_path):
     args = command.split()[1:]
     out = tmp_path / "r.mcap"
     args[args.index("-o") + 1] = str(out)
+    args[args.index("--video") + 1] = str(tmp_path / "videos")
     proc = run_cli(*args)
     assert proc.returncode == 0, proc.stderr  # 0 = the replayed outcome equals the recorded one
     assert out.exists()
+    key = args[args.index("--trial") + 1]
+    assert [p.name for p in (tmp_path / "videos").glob("*.mp4")] == [
+        f"{key.replace('/', '_')}-corner-failure.mp4"
+    ]
 
 
 def test_the_page_renders_to_a_screenshot(page, tmp_path):

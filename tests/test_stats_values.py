@@ -552,3 +552,122 @@ def test_plan_warns_on_a_thin_pilot_and_plans_conservatively(tmp_path, cli):
     refused = cli("plan", "--rates", "0.6,0.5", "--scenes", "10", "--trials-per-scene", "5",
                   "--alternative", "one-sided")  # fmt: skip
     assert refused.returncode == 2 and "planned for pairs" in refused.stderr
+
+
+# -- the monitor's designs (issue 25) ------------------------------------------------------------
+
+
+def _feed(monitor, baseline, candidate):
+    """Feed paired outcomes in order; the first decision and the trial it came at."""
+    for i, success in enumerate(candidate):
+        decision = monitor.add(f"k{i}", "ok", bool(success))
+        if decision is not None:
+            return decision, i + 1
+    return None, len(candidate)
+
+
+@pytest.mark.parametrize(
+    "design,alternative",
+    [("planned", "one-sided"), ("hedged", "two-sided"), ("mixture", "one-sided")],
+)
+def test_the_monitor_runs_the_design_it_was_given_and_records_it(design, alternative):
+    """The monitor stops at the first pair where the chosen e-process (checked against its own
+    formula, fed the same pairs) reaches 1/alpha, and its decision records the design."""
+    from evalharness.sequential import SequentialDesign, SequentialMonitor
+    from evalharness.stats.sequential import EProcess
+
+    rng = np.random.default_rng(31)
+    n = 400
+    base = rng.random(n) < 0.7
+    cand = np.where(base, rng.random(n) < 0.8, rng.random(n) < 0.25)  # a regression
+    keys = [f"k{i}" for i in range(n)]
+    planned = (0.1, 0.2) if design != "mixture" else (None, None)
+    chosen = SequentialDesign(design, alternative, *planned)
+    monitor = SequentialMonitor(
+        keys, {k: ("ok", bool(b)) for k, b in zip(keys, base, strict=True)}, 0.05, None, "b", "d",
+        chosen,
+    )  # fmt: skip
+    decision, at = _feed(monitor, base, cand)
+    process = EProcess(design, alternative, None if design == "mixture" else 0.75)
+    disc = base != cand
+    e = process.e(np.cumsum(base & disc), np.cumsum(disc))
+    expected = int(np.flatnonzero((e >= 20) & disc)[0]) + 1
+    assert decision["decision"] == "rejected" and at == expected == decision["trials"]
+    assert decision["direction"] == "baseline better"
+    assert decision["e_value"] == pytest.approx(e[expected - 1])
+    assert decision["design"] == design and decision["alternative"] == alternative
+    if design != "mixture":
+        assert decision["planned_gap"] == 0.1 and decision["planned_share"] == pytest.approx(0.75)
+
+
+def test_a_one_sided_monitor_never_stops_for_the_candidate():
+    from evalharness.sequential import SequentialDesign, SequentialMonitor
+
+    keys = [f"k{i}" for i in range(200)]
+    baseline = {k: ("ok", False) for k in keys}  # the candidate wins every pair
+    one = SequentialMonitor(
+        keys, baseline, 0.05, None, "b", "d", SequentialDesign(alternative="one-sided")
+    )
+    decision, _ = _feed(one, [False] * 200, [True] * 200)
+    assert decision["decision"] == "completed" and decision["e_value"] < 0.01
+    two = SequentialMonitor(keys, baseline, 0.05, None, "b", "d")
+    decision, at = _feed(two, [False] * 200, [True] * 200)
+    assert decision["direction"] == "candidate better" and at < 10
+
+
+def test_the_group_sequential_monitor_tests_at_its_looks_only():
+    """3 looks over 60 trials (at 20, 40, 60): 12 straight baseline wins cross every bound on
+    the way (Z = 3.46 at 12), but the monitor does not look there; by look 1 the candidate has
+    won some back (Z below 3.71), by look 2 the regression crosses 2.51: it stops at exactly 40
+    and records its looks, bounds and Z."""
+    from evalharness.sequential import SequentialDesign, SequentialMonitor
+
+    keys = [f"k{i}" for i in range(100)]
+    base = [True] * 12 + [False] * 8 + [True] * 10 + [False] * 70
+    cand = [False] * 12 + [True, True, True, False, False, False, False, False]
+    cand += [False] * 10 + [False] * 70
+    monitor = SequentialMonitor(
+        keys, {k: ("ok", b) for k, b in zip(keys, base, strict=True)}, 0.05, 60, "b", "d",
+        SequentialDesign("group-sequential", "two-sided", looks=3),
+    )  # fmt: skip
+    assert monitor.look_at == (20, 40, 60)
+    decision, at = _feed(monitor, base, cand)
+    assert at == 40 and decision["decision"] == "rejected" and decision["trials"] == 40
+    assert decision["direction"] == "baseline better" and decision["looked"] == 2
+    assert decision["z"] == pytest.approx(19 / math.sqrt(25))  # b = 22, c = 3
+    assert decision["look_at"] == [20, 40, 60] and decision["bounds"][1] == pytest.approx(
+        2.5114, abs=1e-3
+    )
+    assert decision["e_value"] is None and decision["design"] == "group-sequential"
+    # no difference at any look: to the budget, exactly at the last look
+    base = [i % 3 != 0 for i in range(100)]
+    monitor = SequentialMonitor(
+        keys, {k: ("ok", b) for k, b in zip(keys, base, strict=True)}, 0.05, 60, "b", "d",
+        SequentialDesign("group-sequential", "two-sided", looks=3),
+    )  # fmt: skip
+    decision, at = _feed(monitor, base, [i % 4 != 0 for i in range(100)])
+    assert at == 60 and decision["decision"] == "budget" and decision["looked"] == 3
+    assert (decision["baseline_wins"], decision["discordant"]) == (10, 25)
+    assert decision["z"] == pytest.approx(-1.0)
+
+
+def test_design_options_refuse_bad_combinations():
+    from evalharness.errors import EvalHarnessError
+    from evalharness.sequential import SequentialDesign, design_from_options
+
+    assert design_from_options(None, "two-sided", None, None, None, None) == SequentialDesign()
+    assert design_from_options(None, "two-sided", None, None, None, 50).is_default
+    bad = [
+        (("planned", "two-sided", None, None, None, None), "needs the planned effect"),
+        (("hedged", "two-sided", 0.1, None, None, None), "needs the planned effect"),
+        (("mixture", "two-sided", 0.1, 0.2, None, None), "apply to --sequential-design planned"),
+        ((None, "two-sided", 0.1, 0.2, None, None), "apply to --sequential-design planned"),
+        (("planned", "two-sided", 0.3, 0.2, None, None), "below --planned-discordance"),
+        ((None, "two-sided", None, None, 3, None), "give --max-trials"),
+        (("hedged", "two-sided", 0.1, 0.2, 3, 100), "drop --sequential-design"),
+        ((None, "one-sided", 0.1, 0.2, 3, 100), "takes its budget from --max-trials"),
+        ((None, "two-sided", None, None, 9, 5), "--max-trials >= 9"),
+    ]
+    for args, message in bad:
+        with pytest.raises(EvalHarnessError, match=message):
+            design_from_options(*args)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import Any
 
 import click
 
@@ -151,8 +152,9 @@ def gate(
     report = compare_runs(
         base, [cand], allow_partial, errors, method, threshold, alpha, labels, inference
     )
-    if report.comparisons[0].sequential is not None:
-        _refuse_for_sequential(click.get_current_context())
+    sequential = report.comparisons[0].sequential
+    if sequential is not None:
+        _refuse_for_sequential(click.get_current_context(), sequential)
     decision = decide(
         report.comparisons[0],
         alpha,
@@ -200,25 +202,35 @@ SEQUENTIAL_IGNORES = {
 }
 
 
-def _refuse_for_sequential(ctx: click.Context) -> None:
-    """A candidate that stopped sequentially is judged by its e-process's decision (the pooled
-    pairs, two-sided, on these scenes, at the run's alpha): refuse an option the gate would
-    otherwise ignore, rather than answer another question than the one asked."""
+def _refuse_for_sequential(ctx: click.Context, seq: dict[str, Any]) -> None:
+    """A candidate that stopped sequentially is judged by its design's decision (the pooled
+    pairs, on these scenes, at the run's alpha, two-sided or one-sided as recorded): refuse an
+    option the gate would otherwise ignore, rather than answer another question than the one
+    asked. A run recorded one-sided accepts --alternative one-sided (the question it answers)
+    and refuses --require improvement (it cannot show one)."""
     from click.core import ParameterSource
 
     from evalharness.errors import EvalHarnessError
 
+    sided = seq.get("alternative", "two-sided")
     given = [
         flag
         for name, flag in SEQUENTIAL_IGNORES.items()
         if ctx.get_parameter_source(name)
         in (ParameterSource.COMMANDLINE, ParameterSource.ENVIRONMENT)
+        and not (name == "alternative" and sided == ctx.params["alternative"] == "one-sided")
     ]
     if given:
         them = "it" if len(given) == 1 else "them"
         raise EvalHarnessError(
             "the candidate stopped sequentially (--sequential-against): its verdict is the"
-            " e-process's decision on the pooled pairs of these scenes (two-sided, at the run's"
+            f" design's decision on the pooled pairs of these scenes ({sided}, at the run's"
             f" alpha), which {', '.join(given)} cannot change; drop {them}, or gate a"
             " fixed-size run"
+        )
+    if sided == "one-sided" and ctx.params["require"] == "improvement":
+        raise EvalHarnessError(
+            "the candidate's sequential run was one-sided (--alternative one-sided: is it"
+            " worse?): it cannot show an improvement; gate it with --require no-regression, or"
+            " run it two-sided"
         )

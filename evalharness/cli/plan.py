@@ -147,6 +147,13 @@ def _rates(value: str | None) -> tuple[float, float] | None:
     " end of its 95% interval nearest 0, the discordance at its upper bound), not its point"
     " estimates.",
 )
+@click.option(
+    "--sequential",
+    is_flag=True,
+    help="Also plan `run --sequential-against` for the pairs' effect: every design's budget"
+    " (--max-trials) for --power, with its expected trial pairs under the effect and under no"
+    " difference, and a recommended design with its run options.",
+)
 @click.option("--json", "as_json", is_flag=True, help="Print the plan as JSON.")
 def plan(
     p10: float | None,
@@ -168,6 +175,7 @@ def plan(
     noise: str,
     alternative: str,
     conservative: bool,
+    sequential: bool,
     as_json: bool,
 ) -> None:
     """Plan a paired comparison.
@@ -218,8 +226,10 @@ def plan(
             p10, p01 = (psi + delta) / 2, (psi - delta) / 2
         if p10 is None or p01 is None:
             raise EvalHarnessError("plan needs --p10 and --p01, or --rates A,B")
-        _pairs(p10, p01, alpha, power, method, as_json, alternative)
+        _pairs(p10, p01, alpha, power, method, as_json, alternative, sequential, seed)
         return
+    if sequential:
+        raise EvalHarnessError("--sequential plans pairs (--p10/--p01 or --rates), not scenes")
     if effect is None:
         raise EvalHarnessError("a design with scenes needs --rates A,B or --pilot A.mcap B.mcap")
     if alternative == "one-sided":
@@ -298,22 +308,32 @@ def _pairs(
     method: str,
     as_json: bool,
     alternative: str = "two-sided",
+    sequential: bool = False,
+    seed: int = 0,
 ) -> None:
     from evalharness.errors import EvalHarnessError
     from evalharness.stats.power import plan as make_plan
+    from evalharness.stats.power import sequential_plans
 
     try:
         result = make_plan(p10, p01, alpha, power, method, alternative=alternative)
+        designs = (
+            sequential_plans(p10, p01, alpha, power, alternative, seed=seed) if sequential else []
+        )
     except ValueError as exc:
         raise EvalHarnessError(str(exc)) from None
     connor = int(-(-result.connor // 1))
     if as_json:
-        click.echo(json.dumps({
+        out = {
             "p10": p10, "p01": p01, "diff": p01 - p10, "delta": p10 - p01, "psi": p10 + p01,
             "alpha": alpha, "alternative": alternative, "power": power, "method": method,
             "connor": result.connor, "connor_pairs": connor, "exact_pairs": result.pairs,
             "exact_power": result.exact_power,
-        }, indent=2))  # fmt: skip
+        }  # fmt: skip
+        if sequential:
+            out["sequential"] = [d.to_json() for d in designs]
+            out["recommended"] = _recommend(designs, p10, p01, alternative)
+        click.echo(json.dumps(out, indent=2))
         return
     click.echo(
         f"diff (candidate - baseline, as compare) = p01 - p10 = {p01 - p10:+.4f}, discordance"
@@ -321,6 +341,57 @@ def _pairs(
     )
     click.echo(f"Connor (normal approximation): {result.connor:.2f} -> {connor} pairs")
     click.echo(f"exact ({method} McNemar): {result.pairs} pairs (power {result.exact_power:.4f})")
+    if sequential:
+        _print_sequential(designs, result.pairs, p10, p01, alternative, power)
+
+
+def _recommend(designs: list[Any], p10: float, p01: float, alternative: str) -> dict[str, Any]:
+    """The hedged e-process: anytime-valid (stop or extend whenever), near the planned
+    design's cost at the planned effect, and it keeps the mixture's quick stop when the effect
+    is larger than planned; and its `run` options."""
+    hedged = next(d for d in designs if d.design == "hedged")
+    options = [
+        "--sequential-design", "hedged", "--planned-gap", f"{abs(p10 - p01):.6g}",
+        "--planned-discordance", f"{p10 + p01:.6g}", "--max-trials", str(hedged.budget),
+    ]  # fmt: skip
+    if alternative == "one-sided":
+        options += ["--alternative", "one-sided"]
+    return {"design": "hedged", "budget": hedged.budget, "run_options": options}
+
+
+def _print_sequential(
+    designs: list[Any], fixed: int, p10: float, p01: float, alternative: str, power: float
+) -> None:
+    from evalharness.report.tables import render
+
+    rows = [
+        [
+            d.design if d.looks is None else f"group-sequential, {d.looks} looks",
+            f"{d.budget} ({d.budget / fixed:.2f}x)",
+            f"{d.power:.3f}",
+            f"{d.expected_h1:.0f} ({d.expected_h1 / fixed:.2f}x)",
+            f"{d.expected_h0:.0f} ({d.expected_h0 / fixed:.2f}x)",
+            d.how,
+        ]
+        for d in designs
+    ]
+    click.echo(
+        f"\nsequential (run --sequential-against, {alternative}): the budget (--max-trials) for"
+        f" power {power}, expected trial pairs under this effect (H1) and under no difference"
+        f" (H0), against the fixed {fixed}"
+    )
+    click.echo(render(["design", "--max-trials", "power", "E[N|H1]", "E[N|H0]", "how"], rows))
+    chosen = _recommend(designs, p10, p01, alternative)
+    click.echo(
+        "recommended: hedged (anytime-valid; near the planned design's cost at this effect, and"
+        " the mixture's quick stop when the effect is larger): run ... --sequential-against"
+        " BASELINE.mcap " + " ".join(chosen["run_options"])
+    )
+    click.echo(
+        "planned: the fewest rollouts of the anytime-valid designs at this effect, slow when the"
+        " effect is smaller than planned; group-sequential (--looks K --max-trials N): valid only"
+        " at its K looks, with N fixed in advance"
+    )
 
 
 def _design(

@@ -13,6 +13,7 @@ from evalharness.cli import exit_codes
 from evalharness.cli.options import (
     PROBABILITY,
     AliasedOption,
+    FiniteFloatRange,
     execution_options,
     policy_options,
     service_options,
@@ -117,6 +118,49 @@ def make_config(
     help="With --sequential-against: stop after N trials without a decision (the budget).",
 )
 @click.option(
+    "--sequential-design",
+    type=click.Choice(["mixture", "planned", "hedged"]),
+    default=None,
+    help="With --sequential-against: the anytime-valid e-process. mixture (the default): the"
+    " Beta(1/2,1/2) mixture of PROTOCOL section 4, quick for any large effect; planned: the"
+    " likelihood ratio at --planned-gap/--planned-discordance, the fewest rollouts at that"
+    " effect; hedged: half of each. `evalharness plan --sequential` compares them.",
+)
+@click.option(
+    "--planned-gap",
+    type=FiniteFloatRange(0, 1, min_open=True, max_open=True),
+    default=None,
+    metavar="G",
+    help="With --sequential-design planned|hedged: the gap in success rate the design is"
+    " planned for, p10 - p01 as a fraction (0.1 = 10 points; the effect of `plan`).",
+)
+@click.option(
+    "--planned-discordance",
+    type=FiniteFloatRange(0, 1, min_open=True),
+    default=None,
+    metavar="PSI",
+    help="With --planned-gap: the planned discordance p10 + p01, P(the two policies disagree on"
+    " a trial) (`plan`'s --discordance).",
+)
+@click.option(
+    "--looks",
+    type=click.IntRange(min=1),
+    default=None,
+    metavar="K",
+    help="With --sequential-against and --max-trials N: a group-sequential design instead,"
+    " testing only after K equally spaced groups of trials up to N (Lan-DeMets O'Brien-Fleming"
+    " bounds; valid at its looks only).",
+)
+@click.option(
+    "--alternative",
+    type=click.Choice(["two-sided", "one-sided"]),
+    default="two-sided",
+    show_default=True,
+    help="With --sequential-against: two-sided (either policy better) or one-sided (the"
+    " baseline better: a regression, the question `gate --require no-regression` asks by"
+    " default; stops sooner for it, never for an improvement).",
+)
+@click.option(
     "--resume",
     is_flag=True,
     help="Continue an interrupted run file: keep its trials, run only the missing ones. "
@@ -151,6 +195,11 @@ def run(
     sequential_against: Path | None,
     alpha: float,
     max_trials: int | None,
+    sequential_design: str | None,
+    planned_gap: float | None,
+    planned_discordance: float | None,
+    looks: int | None,
+    alternative: str,
     resume: bool,
 ) -> None:
     """Evaluate a policy on a suite: run every planned trial, record each to an MCAP run file,
@@ -165,8 +214,20 @@ def run(
     from evalharness.errors import EvalHarnessError
     from evalharness.report.summary import render_summary
     from evalharness.runner import check_usable, execute, prepare
-    from evalharness.sequential import describe
+    from evalharness.sequential import describe, design_from_options
 
+    sequential = (sequential_design, planned_gap, planned_discordance, looks)
+    if sequential_against is None and (
+        max_trials is not None or alpha != 0.05 or sequential != (None,) * 4
+        or alternative != "two-sided"
+    ):  # fmt: skip
+        raise EvalHarnessError(
+            "--alpha, --max-trials, --sequential-design, --planned-gap, --planned-discordance,"
+            " --looks and --alternative apply to --sequential-against only"
+        )
+    design = design_from_options(
+        sequential_design, alternative, planned_gap, planned_discordance, looks, max_trials
+    )
     cfg = make_config(
         policy_spec,
         policy_args,
@@ -196,9 +257,8 @@ def run(
         sequential_against=sequential_against,
         sequential_alpha=alpha,
         max_trials=max_trials,
+        sequential_design=design,
     )
-    if sequential_against is None and (max_trials is not None or alpha != 0.05):
-        raise EvalHarnessError("--alpha and --max-trials apply to --sequential-against only")
     prepared = prepare(cfg)
     if not quiet:
         for note in prepared.notes:

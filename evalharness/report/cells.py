@@ -52,6 +52,15 @@ def stage_table(rows: Sequence[StageRow]) -> tuple[list[str], list[list[str]]]:
     return headers, body
 
 
+NOT_VALID = "not valid (sequential run)"
+
+SEQUENTIAL_INTERVALS = (
+    "intervals of a sequential run are anytime-valid confidence sequences (rates: the"
+    " Beta(1/2, 1/2) mixture; diff: discordance at alpha/10 x share at 9 alpha/10), valid at its"
+    " data-dependent stop, where fixed-n Wilson, Tango and cluster-robust intervals are not"
+)
+
+
 def stage_test_table(test: Any) -> tuple[list[str], list[list[str]]]:
     headers = [
         "stage",
@@ -66,16 +75,21 @@ def stage_test_table(test: Any) -> tuple[list[str], list[list[str]]]:
     body = []
     for (name, rb, ro, t), (_, k, cb, co, tc) in zip(test.reached, test.chain, strict=True):
         label = "success (overall)" if name == "success" else name
+        p, pc = (
+            (NOT_VALID, NOT_VALID)
+            if test.sequential  # its sample size was not fixed
+            else (f"{fmt_p(t.p_value)} ({t.method})", f"{fmt_p(tc.p_value)} ({tc.method})")
+        )
         body.append(
             [
                 label,
                 pct(rb),
                 pct(ro),
-                f"{fmt_p(t.p_value)} ({t.method})",
+                p,
                 str(k),
                 pct(cb),
                 pct(co),
-                f"{fmt_p(tc.p_value)} ({tc.method})",
+                pc,
             ]
         )
     return headers, body
@@ -90,7 +104,8 @@ STAGE_TEST_NOTE = (
 
 
 def stage_test_title(test: Any) -> str:
-    return f"stage tests: {test.run} vs baseline (n = {test.n} paired trials)"
+    seq = "; a sequential run: fixed-n p values not valid" if test.sequential else ""
+    return f"stage tests: {test.run} vs baseline (n = {test.n} paired trials{seq})"
 
 
 STAGE_NOTE = (

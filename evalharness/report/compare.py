@@ -1,4 +1,4 @@
-"""Rendering comparisons: terminal table, Markdown, LaTeX (booktabs), CSV, JSON and HTML."""
+"""Rendering comparisons: terminal table, Markdown, CSV, JSON and HTML; LaTeX in latex.py."""
 
 from __future__ import annotations
 
@@ -12,6 +12,8 @@ from typing import Any
 from evalharness.compare import CompareReport, Comparison, TableResult
 from evalharness.record.reader import Run
 from evalharness.report.cells import (
+    NOT_VALID,
+    SEQUENTIAL_INTERVALS,
     STAGE_NOTE,
     STAGE_TEST_NOTE,
     fmt_ci,
@@ -22,6 +24,7 @@ from evalharness.report.cells import (
     stage_test_table,
     stage_test_title,
 )
+from evalharness.report.latex import render_latex
 from evalharness.report.tables import md_table, pct, render
 
 FORMATS = ("table", "md", "latex", "csv", "json", "html")
@@ -58,15 +61,17 @@ def _notes(c: Comparison) -> list[str]:
 
         notes.append(
             "SEQUENTIAL: " + describe(c.sequential) + "; the p columns show 'seq': fixed-n"
-            " p values are not valid for a run whose sample size was not fixed"
+            " p values are not valid for a run whose sample size was not fixed; the intervals"
+            " (CS) are anytime-valid confidence sequences"
         )
     return notes
 
 
-def _headers(report: CompareReport) -> list[str]:
+def _headers(report: CompareReport, c: Comparison | None = None) -> list[str]:
     conf = f"{100 * (1 - report.alpha):g}%"
     scenes = report.inference == "scenes"
-    rate = f"[{conf} {'Wilson' if scenes else 'CR-t'}]"
+    sequential = c is not None and c.sequential is not None
+    rate = f"[{conf} {'CS' if sequential else 'Wilson' if scenes else 'CR-t'}]"
     return [
         "task",
         "n",
@@ -76,7 +81,7 @@ def _headers(report: CompareReport) -> list[str]:
         "b",
         "c",
         "d",
-        f"diff pts [{conf} {'Tango' if scenes else 'CR-t'}]",
+        f"diff pts [{conf} {'CS' if sequential else 'Tango' if scenes else 'CR-t'}]",
         "p (these scenes)" if scenes else "p (population)",
         "test",
         "p_holm",
@@ -119,6 +124,28 @@ def _rows(report: CompareReport, c: Comparison) -> list[list[str]]:
 
 def footnote(report: CompareReport) -> str:
     """What the table's columns are, and which question its p answers."""
+    text = _fixed_footnote(report)
+    sequential = [c.sequential is not None for c in report.comparisons]
+    if all(sequential):  # no fixed-n interval is printed: the sentence on them goes
+        text = text.replace(_FIXED_INTERVALS, "").replace(_FIXED_CR1, "")
+    elif any(sequential):
+        text = text.replace(" Rates: Wilson", " Rates of a fixed-n run: Wilson")
+        text = text.replace(
+            " Intervals: cluster-robust", " Intervals of a fixed-n run: cluster-robust"
+        )
+    if any(sequential):
+        text += " CS: " + SEQUENTIAL_INTERVALS + "."
+    return text
+
+
+_FIXED_INTERVALS = (
+    " Rates: Wilson intervals; diff: Tango's score interval, which inverts the uncorrected score"
+    " test, not the exact or Yates p printed (the two can disagree near alpha)."
+)
+_FIXED_CR1 = " Intervals: cluster-robust (CR1) t intervals over scenes."
+
+
+def _fixed_footnote(report: CompareReport) -> str:
     from evalharness.compare import QUESTIONS
 
     a = report.alpha
@@ -131,16 +158,16 @@ def footnote(report: CompareReport) -> str:
     )
     if report.inference == "scenes":
         return (
-            f"p answers {QUESTIONS['scenes']}" + common + " Rates: Wilson intervals; diff:"
-            " Tango's score interval, which inverts the uncorrected score test, not the exact or"
-            " Yates p printed (the two can disagree near alpha). Other tests on scenes (not for"
-            " this question): p_obu Obuchowski (chi-square; conservative with few scenes),"
-            " p_flip cluster sign-flip permutation."
+            f"p answers {QUESTIONS['scenes']}" + common + _FIXED_INTERVALS + " Other tests on"
+            " scenes (not for this question): p_obu Obuchowski (chi-square; conservative with"
+            " few scenes), p_flip cluster sign-flip permutation."
         )
     need = next(k for k in range(1, 64) if 2.0 / 2**k < a)
     return (
-        f"p answers {QUESTIONS['population']}" + common + " Intervals: cluster-robust (CR1) t"
-        f" intervals over scenes. A sign-flip p needs at least {need} scenes to reach alpha={a}"
+        f"p answers {QUESTIONS['population']}"
+        + common
+        + _FIXED_CR1
+        + f" A sign-flip p needs at least {need} scenes to reach alpha={a}"
         " (its smallest value is 2 / 2^K); with fewer it is shown as n/a. p_mcnemar: the"
         " conditional test of these scenes, for reference."
     )
@@ -160,7 +187,7 @@ def render_text(report: CompareReport) -> str:
     out = [f"baseline: {_describe_run(report.baseline)}"]
     for run, c in zip(report.others, report.comparisons, strict=True):
         out += ["", f"other:    {_describe_run(run)}", *(f"  {n}" for n in _notes(c)), ""]
-        out.append(render(_headers(report), _rows(report, c), align="lrrrrrrrrrlrrr"))
+        out.append(render(_headers(report, c), _rows(report, c), align="lrrrrrrrrrlrrr"))
     out.append("")
     out.append(footnote(report))
     if report.stages:
@@ -188,7 +215,7 @@ def render_markdown(report: CompareReport) -> str:
     out = [f"**Baseline:** {_describe_run(report.baseline)}"]
     for run, c in zip(report.others, report.comparisons, strict=True):
         out += ["", f"### {_describe_run(run)}", "", *(f"- {n}" for n in _notes(c)), ""]
-        out.append(md_table(_headers(report), _rows(report, c)))
+        out.append(md_table(_headers(report, c), _rows(report, c)))
     out += ["", footnote(report)]
     if report.stages:
         headers, body = stage_table(report.stages)
@@ -224,7 +251,7 @@ def render_html(report: CompareReport) -> str:
     provenance and the highlighted results table of `evalharness report`."""
     from html import escape
 
-    from evalharness.report.html import CSS, provenance, results_table
+    from evalharness.report.html import CSS, decision_table, provenance, results_table
 
     parts = [
         "<!doctype html><html><head><meta charset='utf-8'><title>evalharness compare"
@@ -241,8 +268,9 @@ def render_html(report: CompareReport) -> str:
             f"<h3>{escape(_describe_run(run))}</h3><ul>"
             + "".join(f"<li>{escape(n)}</li>" for n in _notes(c))
             + "</ul>"
+            + decision_table(c)
         )
-        parts.append(_html_table(_headers(report), _rows(report, c)))
+        parts.append(_html_table(_headers(report, c), _rows(report, c)))
     parts.append(f"<p>{escape(footnote(report))}</p>")
     if report.stages:
         headers, body = stage_table(report.stages)
@@ -257,106 +285,6 @@ def render_html(report: CompareReport) -> str:
     if report.stage_tests:
         parts.append(f"<p>{escape(STAGE_TEST_NOTE[0].upper() + STAGE_TEST_NOTE[1:])}</p>")
     return "\n".join([*parts, "</body></html>", ""])
-
-
-def _latex_escape(text: str) -> str:
-    for a, b in (
-        ("\\", r"\textbackslash{}"),
-        ("_", r"\_"),
-        ("%", r"\%"),
-        ("&", r"\&"),
-        ("#", r"\#"),
-    ):
-        text = text.replace(a, b)
-    return text
-
-
-def render_latex(report: CompareReport) -> str:
-    """A booktabs table in a `table` float: runs as rows, tasks (+ the pooled rate) as columns,
-    success rates in % with their interval; per column the best value in bold and the second
-    best underlined; under each non-baseline value its primary p and Holm p against the
-    baseline. The caption says which question the p values answer and which intervals."""
-    from evalharness.compare import QUESTIONS
-
-    tasks = [t.task for t in report.comparisons[0].tasks] + ["Pooled"] if report.comparisons else []
-    runs = [report.baseline, *report.others]
-    tables: list[list[TableResult]] = []
-    for i, _ in enumerate(runs):
-        c = report.comparisons[max(0, i - 1)]
-        tables.append([*c.tasks, c.pooled])
-    rates = [
-        [t.rate_base.estimate if i == 0 else t.rate_other.estimate for t in row]
-        for i, row in enumerate(tables)
-    ]
-    conf = f"{100 * (1 - report.alpha):g}"
-    how = "Wilson" if report.inference == "scenes" else "cluster-robust t"
-    pooled = report.comparisons[0].pooled if report.comparisons else None
-    test = {
-        "exact": "exact McNemar",
-        "yates": "McNemar with Yates' correction",
-        "midp": "mid-p McNemar",
-        "chi2": "McNemar chi-square",
-        "none": "McNemar (no discordant pair: p = 1)",
-    }
-    requested = pooled.mcnemar.requested if pooled else "auto"
-    if report.inference == "scenes" and requested == "auto":
-        tested = (
-            "two-sided paired McNemar tests (exact below the discordant-pair threshold, Yates"
-            " above; the pooled row here: "
-            + test.get(pooled.mcnemar.method if pooled else "", "McNemar")
-            + ")"
-        )
-    elif report.inference == "scenes":
-        tested = f"two-sided paired {test.get(requested, requested)} tests"
-    else:
-        tested = "two-sided cluster sign-flip tests over scenes"
-    lines = [
-        "% needs \\usepackage{booktabs} and \\usepackage[table]{xcolor} with"
-        " \\definecolor{best}{HTML}{C8EFC0} \\definecolor{second}{HTML}{FBF1B3}",
-        r"\begin{table}",
-        r"\centering",
-        r"\begin{tabular}{l" + "c" * len(tasks) + "}",
-        r"\toprule",
-        "Model & " + " & ".join(_latex_escape(t) for t in tasks) + r" \\",
-        r"\midrule",
-    ]
-    for i, run in enumerate(runs):
-        cells = []
-        for j, t in enumerate(tables[i]):
-            column = sorted({round(r[j], 10) for r in rates}, reverse=True)
-            value = f"{100 * rates[i][j]:.1f}"
-            if round(rates[i][j], 10) == column[0]:
-                value = rf"\cellcolor{{best}}\textbf{{{value}}}"
-            elif len(column) > 1 and round(rates[i][j], 10) == column[1]:
-                value = rf"\cellcolor{{second}}\underline{{{value}}}"
-            ci = t.rate_base if i == 0 else t.rate_other
-            value += rf" {{\scriptsize [{100 * ci.low:.1f}, {100 * ci.high:.1f}]}}"
-            if i > 0:
-                holm = "" if j == len(tasks) - 1 else rf", $p_{{Holm}}$={fmt_p(t.p_holm)}"
-                value += rf" {{\scriptsize ($p$={primary_p(t, report.alpha)}{holm})}}"
-            cells.append(value)
-        lines.append(_latex_escape(run.label) + " & " + " & ".join(cells) + r" \\")
-    esc = _latex_escape
-    caption = (
-        esc(
-            f"Success rate (%) with {conf}% {how} intervals; best per column in bold on green,"
-            " second underlined on yellow. "
-        )
-        + "$p$: "
-        + esc(f"{tested} against {report.baseline.label}, Holm-adjusted across tasks (")
-        + "$p_{Holm}$"
-        + esc("; the pooled row keeps its own ")
-        + "$p$"
-        + esc(f"); they answer {QUESTIONS[report.inference]}")
-    )
-    lines += [
-        r"\bottomrule",
-        r"\end{tabular}",
-        rf"\caption{{{caption}}}",
-        r"\end{table}",
-        "",
-    ]
-    return "\n".join(lines)
 
 
 def render_csv(report: CompareReport) -> str:
@@ -458,6 +386,12 @@ def _table_json(t: TableResult, c: Comparison) -> dict[str, Any]:
     return data
 
 
+def _stage_p(test: Any, sequential: bool) -> dict[str, Any]:
+    if sequential:  # a fixed-n p is not valid after optional stopping: not presented
+        return {"p_value": None, "method": test.method, "valid": False, "note": NOT_VALID}
+    return {"p_value": test.p_value, "method": test.method, "valid": True}
+
+
 def report_json(report: CompareReport) -> dict[str, Any]:
     def run_json(run: Run) -> dict[str, Any]:
         return {
@@ -519,8 +453,7 @@ def report_json(report: CompareReport) -> dict[str, Any]:
                             "rate_other": ro,
                             "b": test.b,
                             "c": test.c,
-                            "p_value": test.p_value,
-                            "method": test.method,
+                            **_stage_p(test, t.sequential),
                         }
                         for name, rb, ro, test in t.reached
                     ],
@@ -532,8 +465,7 @@ def report_json(report: CompareReport) -> dict[str, Any]:
                             "rate_other": co,
                             "b": test.b,
                             "c": test.c,
-                            "p_value": test.p_value,
-                            "method": test.method,
+                            **_stage_p(test, t.sequential),
                         }
                         for name, k, cb, co, test in t.chain
                     ],

@@ -9,7 +9,7 @@ from html import escape
 
 from evalharness.compare import QUESTIONS, CompareReport, Comparison, TableResult
 from evalharness.record.reader import Run
-from evalharness.report.cells import primary_p, reachable
+from evalharness.report.cells import SEQUENTIAL_INTERVALS, primary_p, reachable
 from evalharness.report.tables import pct
 
 CSS = """
@@ -148,6 +148,39 @@ def results_table(report: CompareReport) -> str:
         f" ({escape(test)} for the pooled row of the first comparison), answering"
         f" {escape(question)}; * significant at alpha={report.alpha} (tasks: after Holm; the"
         " pooled cell: its own p); (seq): a sequential run, whose fixed-n p is not valid."
-        "</p>"
+        + (
+            f" The {escape(SEQUENTIAL_INTERVALS)}."
+            if any(c.sequential is not None for c in report.comparisons)
+            else ""
+        )
+        + "</p>"
     )
     return "".join(html)
+
+
+def decision_table(c: Comparison) -> str:
+    """A sequential run's decision in full (empty for another run): decision, direction, E
+    (or Z), alpha, design, sidedness, trials fed, discordant pairs, the baseline's wins and
+    the pairs excluded."""
+    seq = c.sequential
+    if seq is None:
+        return ""
+    from evalharness.sequential import GROUP, describe_design
+
+    group = seq.get("design") == GROUP
+    evidence = ("Z", seq.get("z")) if group else ("E", seq.get("e_value"))
+    rows = [
+        ("decision", seq["decision"]),
+        ("direction", seq.get("direction") or "none (no evidence either way)"),
+        (evidence[0], "-" if evidence[1] is None else f"{evidence[1]:.4g}"),
+        ("alpha", f"{seq['alpha']:g}"),
+        ("design", describe_design(seq) or "mixture (Beta(1/2, 1/2)), a look after every pair"),
+        ("sidedness", seq.get("alternative", "two-sided")),
+        ("trials fed", str(seq["trials"])),
+        ("discordant pairs", str(seq["discordant"])),
+        ("baseline wins", str(seq["baseline_wins"])),
+        ("excluded (error/timeout)", str(seq["excluded"])),
+    ]
+    return f"<p><b>{escape(c.run)}: sequential decision</b></p>" + html_table_of(
+        ["", "value"], [list(r) for r in rows], cls="prov decision"
+    )

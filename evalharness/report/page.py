@@ -19,6 +19,7 @@ from pathlib import Path
 from evalharness import __version__
 from evalharness.compare import QUESTIONS, CompareReport
 from evalharness.record.reader import Run
+from evalharness.replay import REPLAY_CAMERA
 from evalharness.report.cells import (
     STAGE_NOTE,
     STAGE_TEST_NOTE,
@@ -26,11 +27,9 @@ from evalharness.report.cells import (
     stage_test_table,
     stage_test_title,
 )
-from evalharness.report.html import CSS, html_table_of, provenance, results_table
+from evalharness.report.html import CSS, decision_table, html_table_of, provenance, results_table
 
 FAILED_SHOWN = 25  # replay commands listed per run (then one --failures command)
-# a camera every task of the adapter has, for the replay commands (Foxglove's image panel)
-REPLAY_CAMERA = {"metaworld": "corner", "robosuite": "agentview", "libero": "agentview"}
 
 
 def _forest(report: CompareReport) -> str:
@@ -97,9 +96,12 @@ def _forest(report: CompareReport) -> str:
             )
     parts.append("</svg>")
     interval = "Tango score" if report.inference == "scenes" else "cluster-robust (CR1) t"
+    sequential = [c.run for c in report.comparisons if c.sequential is not None]
+    if sequential:
+        interval += f" (for {', '.join(sequential)}: anytime-valid confidence sequence)"
     caption = (
         f"<p class='note'>Difference in success rate, other - baseline (points), per task and"
-        f" pooled (bold), with {100 * (1 - report.alpha):g}% {interval} intervals.</p>"
+        f" pooled (bold), with {100 * (1 - report.alpha):g}% {escape(interval)} intervals.</p>"
     )
     return "".join(parts) + caption
 
@@ -130,9 +132,10 @@ def _failed(run: Run) -> str:
     elif failed:
         camera = REPLAY_CAMERA.get(adapter)
         cams = f" --cameras {camera}" if camera else ""
+        video = " --video videos" if camera else ""  # an mp4 of the trial beside its file
         commands = [
             f"evalharness replay {path} --trial {shlex.quote(k)} -o"
-            f" {shlex.quote('replay-' + k.replace('/', '_') + '.mcap')}{cams}"
+            f" {shlex.quote('replay-' + k.replace('/', '_') + '.mcap')}{cams}{video}"
             for k in failed[:FAILED_SHOWN]
         ]
         more = len(failed) - FAILED_SHOWN
@@ -141,7 +144,9 @@ def _failed(run: Run) -> str:
                 f"# ... and {more} more: evalharness replay {path} --failures -o failures.mcap"
                 + cams
             )
-        what = "steps, poses" + (f" and the {camera} camera" if camera else "")
+        what = "the 3D scene, steps, poses" + (
+            f" and the {camera} camera, with an mp4 in videos/" if camera else ""
+        )
         parts.append(
             f"<p>{len(failed)} failed trial(s); each replays bit for bit ({what}, for"
             " Foxglove):</p><pre>\n" + escape("\n".join(commands)) + "\n</pre>"
@@ -189,6 +194,7 @@ def render_page(
             )
             + "</p>"
         )
+        parts.append(decision_table(c))
     parts += ["<h2 id='forest'>Differences</h2>", _forest(report)]
     if report.stages:
         headers, body = stage_table(report.stages)

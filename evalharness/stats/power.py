@@ -152,3 +152,87 @@ def plan(
             return Plan(p10, p01, alpha, power, n0, n, pw, method, alternative)
         n += 1
     raise ValueError(f"no n <= {max_pairs} reaches power {power}")
+
+
+@dataclass(frozen=True)
+class SequentialPlan:
+    """One sequential design at equal power: the budget (--max-trials, in trial pairs) that
+    reaches the target power under the planned effect, the power there, and the expected pairs
+    fed under the effect and under no difference (the same discordance). `how`: "exact" (the
+    e-processes, `stats.sequential.stopping_cdf`) or "simulated" (group-sequential, `reps`
+    seeded studies)."""
+
+    design: str
+    looks: int | None
+    budget: int
+    power: float
+    expected_h1: float
+    expected_h0: float
+    how: str
+
+    def to_json(self) -> dict[str, object]:
+        from dataclasses import asdict
+
+        return asdict(self)
+
+
+def sequential_plans(
+    p10: float,
+    p01: float,
+    alpha: float = 0.05,
+    power: float = 0.8,
+    alternative: str = "two-sided",
+    looks: tuple[int, ...] = (3, 5),
+    reps: int = 20_000,
+    seed: int = 0,
+) -> list[SequentialPlan]:
+    """Every design of `run --sequential-against` planned for the effect (p10, p01): the
+    mixture, planned and hedged e-processes (planned for this effect; exact) and the
+    group-sequential design with each number of `looks` (simulated). One-sided plans a
+    regression (p10 > p01), the only direction the one-sided run tests."""
+    from evalharness.stats import group_sequential as gs
+    from evalharness.stats.sequential import (
+        EProcess,
+        budget_for_power,
+        operating,
+        planned_share,
+        stopping_cdf,
+    )
+
+    delta, psi = _check(p10, p01)
+    if alternative == "one-sided" and delta < 0:
+        raise ValueError(
+            "the one-sided sequential test is for a regression (the baseline better, p10 > p01)"
+        )
+    base, other = max(p10, p01), min(p10, p01)  # the two-sided designs are symmetric
+    share = planned_share(abs(delta), psi)
+    start = plan(base, other, alpha, power, alternative=alternative).pairs
+    out = []
+    for name in ("mixture", "planned", "hedged"):
+        process = EProcess(name, alternative, None if name == "mixture" else share)
+        budget, cdf = budget_for_power(process, alpha, base, other, power, 2 * start)
+        h1 = operating(cdf, budget)
+        h0 = operating(stopping_cdf(process, alpha, psi / 2, psi / 2, budget), budget)
+        out.append(
+            SequentialPlan(
+                name, None, budget, h1.power, h1.expected_pairs, h0.expected_pairs, "exact"
+            )
+        )
+    for k in looks:
+        budget = gs.budget_for_power(k, alpha, alternative, base, other, power, start, reps, seed)
+        sims = [  # the search's own seed: the power it found, and E[N] from the same studies
+            gs.simulate(k, budget, alpha, alternative, a, b, reps, np.random.default_rng(seed))
+            for a, b in ((base, other), (psi / 2, psi / 2))
+        ]
+        out.append(
+            SequentialPlan(
+                "group-sequential",
+                k,
+                budget,
+                sims[0].power,
+                sims[0].expected_pairs,
+                sims[1].expected_pairs,
+                f"simulated, {reps} studies (se {sims[0].mc_se:.3f})",
+            )
+        )
+    return out

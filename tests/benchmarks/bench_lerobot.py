@@ -14,7 +14,8 @@ Printed: per task the successes under each, Fisher's exact test of "the same suc
 (two-sided; the episodes are different draws of the same scene distribution, so the test is
 unpaired), and both wall times. Per-episode agreement is not available on Meta-World: see the
 README ("Evaluating a LeRobot policy") for why lerobot-eval's episodes cannot be aligned with
-any seed. Defaults take ~1 h here (training ~25 min); --quick is a smoke run of the script.
+any seed. Training dominates: lerobot-train took 3.2 s a step here on an idle machine (2 cores,
+480-pixel frames, batch 16), ~2.2 h for the default 2,500 steps; --quick is a smoke run.
 """
 
 from __future__ import annotations
