@@ -19,6 +19,7 @@ def tests(session: nox.Session) -> None:
     """The test suite on real simulators (what CI runs)."""
     session.install(*TEST_INSTALL)
     session.run("npm", "ci", "--silent", "--prefix", "tests/node", external=True)
+    session.run("npm", "ci", "--silent", "--prefix", "tests/node/foxglove3d", external=True)
     session.run("evalharness", "runtime", "install", "libero")
     session.run("python", "-m", "pytest", "-q", *session.posargs)
 
