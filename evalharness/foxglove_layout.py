@@ -18,6 +18,8 @@ TARGETS = {
     "robosuite": [0.0, 0.0, 0.85],
     "libero": [0.0, 0.0, 0.9],
 }
+# the floor's height, where the grid lies (Meta-World's table top is at z = 0, its floor below)
+FLOORS = {"metaworld": -0.91}
 PLOTTED = 7  # action dimensions plotted at most
 
 
@@ -38,10 +40,17 @@ def layout(adapter: str, cameras: Sequence[str], action_dim: int) -> dict[str, A
                 "near": 0.01,
                 "far": 100.0,
             },
-            # transforms preloaded: seeking shows the poses at once; the bodies' axes small
+            # transforms preloaded: seeking shows the poses at once; the bodies' axes small, and
+            # no line from every body to its parent (all are children of world: lines to the
+            # robot's base would cross the arm)
             "scene": {
                 "meshUpAxis": "z_up",
-                "transforms": {"enablePreloading": True, "showLabel": False, "axisScale": 0.15},
+                "transforms": {
+                    "enablePreloading": True,
+                    "showLabel": False,
+                    "axisScale": 0.15,
+                    "lineWidth": 0,
+                },
             },
             "topics": {"/replay/scene": {"visible": True}, "/replay/tf": {"visible": True}},
             "layers": {
@@ -54,7 +63,7 @@ def layout(adapter: str, cameras: Sequence[str], action_dim: int) -> dict[str, A
                     "divisions": 20,
                     "lineWidth": 1,
                     "color": "#248eff40",
-                    "position": [0, 0, 0],
+                    "position": [0, 0, FLOORS.get(adapter, 0.0)],
                     "rotation": [0, 0, 0],
                 }
             },

@@ -37,8 +37,11 @@ SCHEMAS: dict[str, dict[str, Any]] = {
             "step": {"type": "integer"},
             "values": {
                 "type": "array",
+                # JSON has no NaN: a value that is not finite is written as null (a gap in a
+                # plot). The schema says number only: Foxglove Studio's JSON-schema reader takes
+                # one type per array item (["number", "null"] drops the topic)
                 "description": "null where the value is not finite (NaN, inf): a gap in a plot",
-                "items": {"type": ["number", "null"]},
+                "items": {"type": "number"},
             },
         },
     },

@@ -5,8 +5,8 @@ prebuilt app, pinned in tests/node/foxglove3d/package-lock.json) in headless Chr
 3D panel of the layout `replay` writes, and takes a PNG of the panel. The scene's own saturated
 material colours (the Sawyer's red links, the drawer's green) must cover a sizeable part of the
 picture, and must not when the same file without /replay/scene is drawn: then Studio draws the
-grid and the frames' axes of /replay/tf only. Studio must report no problem with the scene or
-transform topics. It needs node, Chromium (/usr/bin/chromium) and
+grid and the frames' axes of /replay/tf only. Studio must report no problem with any topic
+of the file. It needs node, Chromium (/usr/bin/chromium) and
 `npm ci --prefix tests/node/foxglove3d`; without them these tests fail (they are never skipped).
 """
 
@@ -32,6 +32,7 @@ INSTALL = "npm ci --prefix tests/node/foxglove3d"
 CHROMIUM = "/usr/bin/chromium"
 STEPS = 12  # Meta-World steps are 12.5 ms of simulation time
 SEEK = 0.1  # seconds into the replay: step 8
+GRID_COLOUR = "#248eff"  # the layout's grid (at 25% opacity)
 
 
 def _node() -> str:
@@ -101,9 +102,12 @@ def scene_colours(replay: Path) -> dict[str, tuple[float, float, float]]:
     return colours
 
 
-def coverage(png: Path, rgb: tuple[float, float, float]) -> float:
+def coverage(
+    png: Path, rgb: tuple[float, float, float], saturation: float | None = None, lit: float = 0.15
+) -> float:
     """The fraction of the picture's pixels of `rgb`'s hue, about as saturated (lit or shaded:
-    Studio lights the scene, so values vary but the hue of a saturated material stays)."""
+    Studio lights the scene, so values vary but the hue of a saturated material stays);
+    `saturation`: the least saturation counted (default half of `rgb`'s)."""
     from PIL import Image
 
     pixels = np.asarray(Image.open(png).convert("RGB"), dtype=float) / 255.0
@@ -122,7 +126,8 @@ def coverage(png: Path, rgb: tuple[float, float, float]) -> float:
     h, s, _ = colorsys.rgb_to_hsv(*rgb)
     assert s >= 0.3, f"{rgb} is not a saturated colour"
     near = np.abs((hue - h * 360.0 + 180.0) % 360.0 - 180.0) < 10.0
-    return float((near & (sat >= 0.5 * s) & (mx > 0.15)).mean())
+    least = 0.5 * s if saturation is None else saturation
+    return float((near & (sat >= least) & (mx > lit)).mean())
 
 
 def test_foxglove_studio_draws_the_replayed_scene(tmp_path, cli):
@@ -146,9 +151,10 @@ def test_foxglove_studio_draws_the_replayed_scene(tmp_path, cli):
     result = render(replay, shot, layout)
     bare_result = render(bare, bare_shot, layout)
     assert result["time"] == bare_result["time"] == f"{SEEK:.9f}"  # Studio seeked there
-    for r in (result, bare_result):
-        scene_problems = [e for e in r["errors"] if "/replay/scene" in e or "/replay/tf" in e]
-        assert not scene_problems, scene_problems
+    # Studio reads every topic of the file: no player problem (a schema it cannot read drops
+    # its topic, e.g. an array item typed ["number", "null"]), no page or console error
+    assert result["errors"] == [], result["errors"]
+    assert bare_result["errors"] == [], bare_result["errors"]
 
     colours = scene_colours(replay)
     arm, drawer = colours["body/right_l1"], colours["body/drawercase_link"]
@@ -156,6 +162,7 @@ def test_foxglove_studio_draws_the_replayed_scene(tmp_path, cli):
         drawn, bare_drawn = coverage(shot, rgb), coverage(bare_shot, rgb)
         assert drawn >= least, (rgb, drawn)
         assert bare_drawn < 0.1 * least, (rgb, bare_drawn)
-    # the bare picture is Studio's drawing too, not an empty page: the grid and the axes of the
-    # recorded frames (their parent lines yellow) are there
-    assert coverage(bare_shot, (1.0, 1.0, 0.0)) > 0.0005
+    # the bare picture is Studio's drawing too, not an empty page: the grid (the layout's
+    # light blue) and the axes of the recorded frames are there
+    grid = tuple(int(GRID_COLOUR[i : i + 2], 16) / 255 for i in (1, 3, 5))  # drawn translucent
+    assert coverage(bare_shot, grid, saturation=0.1) > 0.01
