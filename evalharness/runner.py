@@ -23,6 +23,7 @@ from evalharness.executors.local import LocalExecutor
 from evalharness.executors.worker import RETRY, WorkerSpec
 from evalharness.outputs import ensure_dir
 from evalharness.policies import CONTROLLED
+from evalharness.policies.lerobot_dir import BLOCK
 from evalharness.policies.loader import close_quietly, policy_identity, policy_modules
 from evalharness.record.reader import Run, read_run
 from evalharness.record.reader import trial_key_string as key_string_of
@@ -476,6 +477,12 @@ def prepare(cfg: RunConfig) -> PreparedRun:
         from evalharness.runtime import get_runtime
 
         lerobot.check_trials(cfg.scenario.adapter, cfg.scenario.trials(cfg.repeat))
+        if lerobot.batched and cfg.policy_instances != 1:
+            raise EvalHarnessError(
+                f"--policy-instances is for a LeRobot policy served one trial at a time; a"
+                f" {lerobot.type} policy is batched: one copy serves every worker (drop"
+                " --policy-instances)"
+            )
         if cfg.executor == "ray":
             raise EvalHarnessError(
                 "a LeRobot policy is served by the LeRobot runtime on this machine: use the"
@@ -618,6 +625,11 @@ def prepare(cfg: RunConfig) -> PreparedRun:
             )
             assert served is not None
             notes += [f"not as openpi's client: {d}" for d in served["served"]["deviations"]]
+        elif lerobot is not None and served is not None and lerobot.batched:
+            notes.append(
+                f"a LeRobot {lerobot.type} policy is batched: one copy serves every worker, in"
+                f" blocks of {BLOCK} trials (the same actions whatever the batch)"
+            )
         elif lerobot is not None and served is not None:
             n = int(served["batching"].get("instances") or 1)
             workers = cfg.workers or os.cpu_count() or 1

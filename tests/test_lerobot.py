@@ -177,16 +177,16 @@ def test_export_writes_a_lerobot_dataset_that_lerobot_loads(lerobot):
 
 
 def test_a_trained_lerobot_policy_runs_alike_in_any_worker_count_and_mode(lerobot, cli, tmp_path):
-    """`run --policy lerobot:DIR` (served by the LeRobot runtime) gives the same trials, to the
-    final object distance, with 1 worker, with 2 workers and 2 policy instances, and through
-    `serve lerobot:DIR` reached as remote:; the trials differ from one another (not a constant
+    """`run --policy lerobot:DIR` (served by the LeRobot runtime, batched) gives the same trials,
+    to the final object distance, with 1 worker, with 2 workers, and through `serve
+    lerobot:DIR` reached as remote:; the trials differ from one another (not a constant
     policy), and the run file records the runtime's versions."""
     policy = f"lerobot:{lerobot['last']}"
     suite = str(lerobot["work"] / "eval.toml")
     runs = {}
     for name, extra in (
         ("one", ["--workers", "1"]),
-        ("two", ["--workers", "2", "--policy-instances", "2"]),
+        ("two", ["--workers", "2"]),
     ):
         res = cli("run", "--policy", policy, "--suite", suite, "-o", f"{name}.mcap",
                   "--quiet", *extra, cwd=tmp_path)  # fmt: skip
@@ -235,6 +235,7 @@ def test_a_trained_lerobot_policy_runs_alike_in_any_worker_count_and_mode(lerobo
     reach = [o for o in base if "/reach-v3/" in o[0]]
     assert len(reach) == 4 and len({o[4] for o in reach}) == 4  # every trial's hand elsewhere
     served = runs["one"].info["policy"]
+    assert runs["one"].info["service"]["batching"]["batched"] is True  # act_batch: one copy
     text = json.dumps(runs["one"].info)
     assert "lerobot" in text and "2.14.1" in text, served  # LeRobot's torch, from the runtime
 
@@ -303,6 +304,86 @@ def test_lerobot_noise_comes_from_the_trial_and_is_shared_by_checkpoints(lerobot
     assert b_actions != first_actions
 
 
+BATCH_PROBE = """
+import json, sys
+import numpy as np
+from evalharness.policies import ActRequest, TrialContext
+from evalharness.policies.lerobot import LeRobotPolicy
+
+N = 20  # steps per trial: chunks at steps 0, 8 and 16 (n_action_steps 8)
+
+def ctx(seed):
+    return TrialContext("s", "metaworld", "drawer-close-v3", 0, 0, "Push and close a drawer",
+        1, seed, np.random.default_rng(seed), -np.ones(4), np.ones(4), N,
+        {"camera_obs": True, "cameras": ["corner2"], "camera_size": 64,
+         "image_convention": "lerobot"})
+
+def observations(seed):
+    r = np.random.default_rng(seed)
+    return [{"state": np.concatenate([r.normal(size=4), np.zeros(35)]),
+             "corner2_image": r.integers(0, 256, (64, 64, 3), dtype=np.uint8)}
+            for _ in range(N)]
+
+policy = LeRobotPolicy("lerobot:" + sys.argv[1])
+seeds = [11, 12, 13, 14, 15]
+obs = {s: observations(s) for s in seeds}
+alone = {}
+for s in seeds:  # unbatched: act, one trial after another
+    policy.reset(ctx(s))
+    alone[s] = [policy.act(o).tolist() for o in obs[s]]
+forwards = []
+real = policy.policy.diffusion.generate_actions
+def counted(batch, noise=None):
+    forwards.append(int(batch["observation.state"].shape[0]))
+    return real(batch, noise=noise)
+policy.policy.diffusion.generate_actions = counted
+
+def batched(starts):
+    forwards.clear()
+    states = {s: {} for s in starts}
+    got = {s: [] for s in starts}
+    for t in range(N + max(starts.values())):
+        live = [s for s in starts if 0 <= t - starts[s] < N]
+        requests = [ActRequest(ctx(s), obs[s][t - starts[s]], states[s]) for s in live]
+        for s, action in zip(live, policy.act_batch(requests)):
+            got[s].append(action.tolist())
+    return got, list(forwards)
+
+lockstep, lockstep_forwards = batched({s: 0 for s in seeds})
+mixed, mixed_forwards = batched({11: 0, 12: 3, 13: 0, 14: 8, 15: 1})
+print(json.dumps({"alone": alone, "lockstep": lockstep, "mixed": mixed,
+                  "lockstep_forwards": lockstep_forwards, "mixed_forwards": mixed_forwards}))
+"""
+
+
+def test_lerobot_act_batch_gives_each_trial_its_unbatched_actions(lerobot, tmp_path):
+    """A diffusion policy's act_batch (what the policy service calls): five trials stepped
+    together (one forward pass for four of them at each new chunk) or at mixed steps get, to
+    the last bit, the actions each gets alone through act; with DDIM (no noise after the prior)
+    and with DDPM (noise drawn at every denoising step, from each trial's own generator)."""
+    ddpm = tmp_path / "ddpm"
+    shutil.copytree(lerobot["last"], ddpm)
+    config = json.loads((ddpm / "config.json").read_text())
+    assert config["noise_scheduler_type"] == "DDIM"
+    config["noise_scheduler_type"] = "DDPM"
+    (ddpm / "config.json").write_text(json.dumps(config))
+    results = {}
+    for name, policy in (("ddim", lerobot["last"]), ("ddpm", ddpm)):
+        out = runtime_python(BATCH_PROBE, str(policy))
+        assert out.returncode == 0, out.stderr[-3000:]
+        got = json.loads(out.stdout.strip().splitlines()[-1])
+        results[name] = got
+        assert got["lockstep"] == got["alone"], name
+        assert got["mixed"] == got["alone"], name
+        # batched for real: 5 trials in lockstep, 3 chunks each, in blocks of 4 rows: 2 passes a
+        # chunk instead of 5
+        assert got["lockstep_forwards"] == [4] * 6, got["lockstep_forwards"]
+        assert len(got["mixed_forwards"]) < 15
+        actions = got["alone"]
+        assert actions["11"] != actions["12"]  # trials draw their own noise
+    assert results["ddpm"]["alone"]["11"] != results["ddim"]["alone"]["11"]  # DDPM sampled
+
+
 def test_lerobot_policy_bad_input_is_one_line_before_any_trial(lerobot, cli, tmp_path):
     """A directory that is not a LeRobot policy, a policy whose features the suite does not
     provide (state size, image size, no LeRobot camera), a missing runtime: one line, exit 2,
@@ -337,6 +418,8 @@ def test_lerobot_policy_bad_input_is_one_line_before_any_trial(lerobot, cli, tmp
         (["--policy", f"lerobot:{last}", "--suite", "robosuite"], "has no such mapping"),
         (["--policy", f"lerobot:{last}", "--suite", suite, "--checkpoint", str(last)],
          "takes no --checkpoint"),
+        (["--policy", f"lerobot:{last}", "--suite", suite, "--policy-instances", "2"],
+         "a diffusion policy is batched"),
     ]  # fmt: skip
     for i, (args, needle) in enumerate(cases):
         out = f"bad{i}.mcap"

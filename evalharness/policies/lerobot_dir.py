@@ -37,6 +37,10 @@ FILES = (
 # What LeRobot's env of each benchmark provides: feature -> (type, shape; None = from options)
 METAWORLD_STATE_DIM = 4  # lerobot/envs/metaworld.py: agent_pos = raw_obs[:4]
 SUPPORTED = ("metaworld",)
+# policy types served batched (`policies.lerobot`: act_batch, blocks of BLOCK trials); the others
+# one trial at a time per copy (--policy-instances)
+BATCHED_TYPES = ("diffusion",)
+BLOCK = 4
 
 
 def parse_lerobot(spec: str) -> Path:
@@ -102,6 +106,10 @@ class LeRobotDir:
             features("output_features"),
             int(steps) if isinstance(steps, int) else None,
         )
+
+    @property
+    def batched(self) -> bool:
+        return self.type in BATCHED_TYPES
 
     @property
     def reads_images(self) -> bool:

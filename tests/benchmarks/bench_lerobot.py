@@ -7,8 +7,8 @@ same parallelism (2 cores):
 * `lerobot-eval --env.type=metaworld` (LeRobot's env, its vector env of `--batch-size` envs,
   one process, asynchronous envs off as by default), and
 * `evalharness run --policy lerobot:DIR --suite metaworld-lerobot` (our Meta-World adapter in
-  LeRobot's image convention, 2 simulator workers, the policy served by the LeRobot runtime with
-  2 instances).
+  LeRobot's image convention, 2 simulator workers, the policy served batched by the LeRobot
+  runtime).
 
 Printed: per task the successes under each, Fisher's exact test of "the same success rate"
 (two-sided; the episodes are different draws of the same scene distribution, so the test is
@@ -98,7 +98,7 @@ def main() -> None:
     t = time.perf_counter()
     evalharness("run", "--policy", f"lerobot:{policy}", "--suite", "metaworld-lerobot",
                 "--tasks", tasks, "--episodes", str(args.episodes), "--trials", "1",
-                "--workers", "2", "--policy-instances", "2", "-o", "ours.mcap", "--force",
+                "--workers", "2", "-o", "ours.mcap", "--force",
                 "--quiet", cwd=work)  # fmt: skip
     timings["evalharness run"] = time.perf_counter() - t
 
