@@ -344,13 +344,13 @@ def test_identical_runs_of_400_trials_pass_and_a_collapse_fails(tmp_path, cli):
     assert f"the regression is at most {bound:.1f} pts" in proc.stdout, proc.stdout
     assert proc.stdout.startswith("PASS: non-inferior within --margin 5 pts")
     # the collapse: 2 tasks x 2 scenes x 1 trial, all succeed -> all fail
-    ok = _identical(tmp_path, "ok4", 1, 1, rate=1.0)
-    hang = _identical(tmp_path, "hang4", 1, 1, rate=0.0)
+    ok = _identical(tmp_path, "ok4", 2, 1, rate=1.0)
+    hang = _identical(tmp_path, "hang4", 2, 1, rate=0.0)
     junit = tmp_path / "gate.xml"
     collapsed = cli("gate", str(ok), str(hang), "--junit", str(junit))
     assert collapsed.returncode == 1, collapsed.stdout
     assert collapsed.stdout.startswith("INCONCLUSIVE"), collapsed.stdout
-    assert "b=2 c=0" in collapsed.stdout
+    assert "b=4 c=0" in collapsed.stdout
     root = ET.parse(junit).getroot()
     assert root.find("testsuite").get("failures") == "1"
     # the same with the population question: its cluster-robust bound

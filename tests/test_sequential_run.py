@@ -128,7 +128,8 @@ def test_real_runs_stop_early_or_run_to_the_budget(tmp_path, cli):
     assert undecided.returncode == 1 and undecided.stdout.startswith("INCONCLUSIVE")
     assert cli("gate", str(base), str(same), "--allow-inconclusive").returncode == 0
     for option in (["--per-task"], ["--inference", "population"], ["--margin", "2"],
-                   ["--alternative", "two-sided"], ["--min-discordant", "3"]):  # fmt: skip
+                   ["--alternative", "two-sided"], ["--min-discordant", "3"],
+                   ["--fail-underpowered"], ["--method", "exact"]):  # fmt: skip
         refused = cli("gate", str(base), str(noisy), *option)
         assert refused.returncode == 2 and f"which {option[0]} cannot change" in refused.stderr
     again = cli("run", "--policy", "plugin:oracle", *common, "--sequential-against", str(base),
