@@ -331,6 +331,18 @@ alone = {}
 for s in seeds:  # unbatched: act, one trial after another
     policy.reset(ctx(s))
     alone[s] = [policy.act(o).tolist() for o in obs[s]]
+native = []  # LeRobot's own select_action at batch 1, the global generator at the trial's state
+import torch
+policy.policy.reset()
+state = torch.Generator().manual_seed(11).get_state()
+for o in obs[11]:
+    observation = policy._observation(o, "Push and close a drawer")
+    with torch.random.fork_rng(devices=[]):
+        torch.set_rng_state(state)
+        with torch.inference_mode():
+            action = policy.policy.select_action(observation)
+        state = torch.get_rng_state()
+    native.append(policy._action(action).tolist())
 forwards = []
 real = policy.policy.diffusion.generate_actions
 def counted(batch, noise=None):
@@ -351,7 +363,7 @@ def batched(starts):
 
 lockstep, lockstep_forwards = batched({s: 0 for s in seeds})
 mixed, mixed_forwards = batched({11: 0, 12: 3, 13: 0, 14: 8, 15: 1})
-print(json.dumps({"alone": alone, "lockstep": lockstep, "mixed": mixed,
+print(json.dumps({"alone": alone, "lockstep": lockstep, "mixed": mixed, "native": native,
                   "lockstep_forwards": lockstep_forwards, "mixed_forwards": mixed_forwards}))
 """
 
@@ -360,7 +372,8 @@ def test_lerobot_act_batch_gives_each_trial_its_unbatched_actions(lerobot, tmp_p
     """A diffusion policy's act_batch (what the policy service calls): five trials stepped
     together (one forward pass for four of them at each new chunk) or at mixed steps get, to
     the last bit, the actions each gets alone through act; with DDIM (no noise after the prior)
-    and with DDPM (noise drawn at every denoising step, from each trial's own generator)."""
+    and with DDPM (noise drawn at every denoising step, from each trial's own generator); and
+    LeRobot's own select_action at batch 1, fed the same noise, within 1e-5 of them."""
     ddpm = tmp_path / "ddpm"
     shutil.copytree(lerobot["last"], ddpm)
     config = json.loads((ddpm / "config.json").read_text())
@@ -381,6 +394,9 @@ def test_lerobot_act_batch_gives_each_trial_its_unbatched_actions(lerobot, tmp_p
         assert len(got["mixed_forwards"]) < 15
         actions = got["alone"]
         assert actions["11"] != actions["12"]  # trials draw their own noise
+        # LeRobot at batch 1 (its kernels sum in another order than in a block of 4): the same
+        # noise, actions within 1e-5 (the README's 2.4e-6 was measured so)
+        assert np.abs(np.array(got["native"]) - np.array(actions["11"])).max() <= 1e-5
     assert results["ddpm"]["alone"]["11"] != results["ddim"]["alone"]["11"]  # DDPM sampled
 
 
