@@ -25,7 +25,8 @@ NumPy's array constructors are allowed.
 Observations: LIBERO's dict unchanged (``agentview_image``, ``robot0_eye_in_hand_image``: H x W x 3
 uint8 as robosuite renders them, upside down: openpi and OpenVLA rotate them by 180 degrees;
 ``robot0_eef_pos``, ``robot0_eef_quat`` (x y z w), ``robot0_gripper_qpos``, every object's pose),
-plus ``state``: openpi's 8-d vector (eef position, axis-angle, gripper qpos), and for goals that
+plus ``robot0_eef_mat`` (the OSC controller's end-effector rotation matrix, which LeRobot's env
+reads), ``state``: openpi's 8-d vector (eef position, axis-angle, gripper qpos), and for goals that
 place one movable object (``In``/``On``) ``grasp_pos`` (the object) and ``target_pos`` (where it
 goes), which scripted experts use. Cameras are rendered only with ``camera_obs = true`` and when
 the policy reads images (the oracle does not).
@@ -263,6 +264,9 @@ class LiberoTaskEnv:
 
     def _augment(self, obs: dict[str, Any]) -> dict[str, Any]:
         obs = dict(obs)
+        # the OSC controller's end-effector rotation (from its last update), which LeRobot's
+        # LIBERO env gives its policies as robot_state.eef.mat (lerobot/envs/libero.py)
+        obs["robot0_eef_mat"] = np.array(self._env.env.robots[0].controller.ee_ori_mat)
         obs["state"] = np.concatenate(
             [
                 obs["robot0_eef_pos"],
