@@ -9,7 +9,9 @@ code, called as ``lerobot/scripts/lerobot_eval.py`` (lerobot 0.4.4) calls it:
   ``make_pre_post_processors(cfg, pretrained_path=DIR, preprocessor_overrides=...)`` with the
   same overrides as lerobot-eval, ``make_env_pre_post_processors(env_cfg, cfg)``;
 * every step: LeRobot's env observation (Meta-World: ``pixels`` = the corner2 image as the
-  suite renders it in LeRobot's convention, ``agent_pos`` = ``state[:4]``), then
+  suite renders it in LeRobot's convention, ``agent_pos`` = ``state[:4]``; LIBERO: what
+  ``LiberoEnv._format_raw_obs`` makes of the raw robosuite observation with lerobot-eval's
+  ``obs_type = "pixels_agent_pos"``, see `libero_observation`), then
   ``preprocess_observation``, the task's instruction as ``task``, the env preprocessor, the
   policy preprocessor, ``policy.select_action`` under ``torch.inference_mode()`` (the policy's own
   action queue: one action per step, a new chunk every ``n_action_steps``), the postprocessor and
@@ -55,6 +57,7 @@ from evalharness.errors import EvalHarnessError
 from evalharness.policies import CONTROLLED, ActRequest, TrialContext, state_of
 from evalharness.policies.lerobot_dir import (
     BLOCK,
+    LIBERO_CAMERAS,
     METAWORLD_STATE_DIM,
     LeRobotDir,
     parse_lerobot,
@@ -80,12 +83,53 @@ def lerobot_versions() -> dict[str, str]:
 
 
 def env_config(adapter: str, task: str) -> Any:
-    """LeRobot's env config of the benchmark (what lerobot-eval's `--env.type` builds)."""
-    from lerobot.envs.configs import MetaworldEnv
+    """LeRobot's env config of the benchmark (what lerobot-eval's `--env.type` builds; LIBERO's
+    task is the task's suite, e.g. ``libero_object``: its env processor is LiberoProcessorStep)."""
+    from lerobot.envs.configs import LiberoEnv, MetaworldEnv
 
     if adapter == "metaworld":
         return MetaworldEnv(task=task)
+    if adapter == "libero":
+        from evalharness.suites.libero import task_table
+
+        return LiberoEnv(task=task_table()[task]["suite"])
     raise EvalHarnessError(f"no LeRobot env mapping for suite adapter {adapter!r}")
+
+
+def libero_observation(obs: Any) -> dict[str, Any]:
+    """The observation LeRobot's LIBERO env returns for the adapter's raw one, written as
+    ``LiberoEnv._format_raw_obs`` (lerobot 0.4.4) writes it with ``obs_type =
+    "pixels_agent_pos"`` (lerobot-eval's, the config's default): the camera images as robosuite
+    renders them (not rotated: LeRobot's LiberoProcessorStep rotates them by 180 degrees) under
+    ``pixels`` (``agentview_image`` -> ``image``, ``robot0_eye_in_hand_image`` -> ``image2``; the
+    ones the suite rendered), and the nested ``robot_state``, entries missing from the raw
+    observation as None (as its ``raw_obs.get``). One env's, unbatched."""
+
+    def get(key: str) -> Any:
+        value = obs.get(key)
+        return None if value is None else np.asarray(value)
+
+    images = {name: get(key) for key, name in LIBERO_CAMERAS.items() if key in obs}
+    return {
+        "pixels": images,
+        "robot_state": {
+            "eef": {
+                "pos": get("robot0_eef_pos"),
+                "quat": get("robot0_eef_quat"),
+                "mat": get("robot0_eef_mat"),  # LeRobot: robots[0].controller.ee_ori_mat
+            },
+            "gripper": {"qpos": get("robot0_gripper_qpos"), "qvel": get("robot0_gripper_qvel")},
+            "joints": {"pos": get("robot0_joint_pos"), "vel": get("robot0_joint_vel")},
+        },
+    }
+
+
+def _batched(tree: Any, dtype: Any) -> Any:
+    """One env's observation as gymnasium's vector env of one env stacks it (a leading axis of
+    1, in the observation space's dtype)."""
+    if isinstance(tree, dict):
+        return {k: _batched(v, dtype) for k, v in tree.items()}
+    return None if tree is None else np.asarray(tree, dtype=dtype)[None]
 
 
 class LeRobotPolicy:
@@ -170,8 +214,20 @@ class LeRobotPolicy:
         self._instruction = ctx.instruction
 
     def _env_observation(self, obs: Any) -> dict[str, Any]:
-        """The observation LeRobot's Meta-World env returns (``_format_raw_obs``), batched as
-        its vector env batches it (one env)."""
+        """The observation LeRobot's env of the benchmark returns (its ``_format_raw_obs``),
+        batched as its vector env batches it (one env)."""
+        if self._adapter == "libero":
+            raw = libero_observation(obs)
+            for name in self.dir.inputs:
+                key = name.removeprefix("observation.images.")
+                if name != key and key not in raw["pixels"]:
+                    raise EvalHarnessError(
+                        f"{self.spec} reads {name}, but the suite rendered no such image"
+                    )
+            return {
+                "pixels": _batched(raw["pixels"], np.uint8),
+                "robot_state": _batched(raw["robot_state"], np.float64),
+            }
         state = np.asarray(state_of(obs), dtype=np.float64)
         out: dict[str, Any] = {"agent_pos": state[None, :METAWORLD_STATE_DIM]}
         if "observation.image" in self.dir.inputs:

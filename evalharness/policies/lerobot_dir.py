@@ -13,7 +13,12 @@ The observation each benchmark gives a LeRobot policy is the one LeRobot's env f
 (lerobot 0.4.4, ``lerobot/envs/metaworld.py`` and ``lerobot/envs/utils.py``): Meta-World
 ``observation.image`` (the ``corner2`` camera, LeRobot's image convention: the suite option
 ``image_convention = "lerobot"``, e.g. ``--suite metaworld-lerobot``) and ``observation.state``
-(the hand's position and the gripper opening, the first 4 entries of the state vector).
+(the hand's position and the gripper opening, the first 4 entries of the state vector); LIBERO
+(``lerobot/envs/libero.py``, ``lerobot/processor/env_processor.py``) ``observation.images.image``
+(the ``agentview`` camera), ``observation.images.image2`` (``robot0_eye_in_hand``), both at the
+suite's ``camera_size``, and ``observation.state`` (8: the end effector's position, the
+axis-angle of its quaternion and the two gripper joints, which LeRobot's ``LiberoProcessorStep``
+computes from the raw observation).
 """
 
 from __future__ import annotations
@@ -36,7 +41,13 @@ FILES = (
 
 # What LeRobot's env of each benchmark provides: feature -> (type, shape; None = from options)
 METAWORLD_STATE_DIM = 4  # lerobot/envs/metaworld.py: agent_pos = raw_obs[:4]
-SUPPORTED = ("metaworld",)
+# lerobot/envs/libero.py: camera_name_mapping (raw image key -> pixels key, which
+# preprocess_observation prefixes with observation.images.), and LiberoProcessorStep's state
+LIBERO_CAMERAS = {"agentview_image": "image", "robot0_eye_in_hand_image": "image2"}
+LIBERO_STATE_DIM = 8  # eef pos (3), axis-angle of the eef quaternion (3), gripper qpos (2)
+LIBERO_ACTION_DIM = 7
+LIBERO_CAMERA_SIZE = 256  # the suite's default camera_size, as LeRobot's LiberoEnv renders
+SUPPORTED = ("metaworld", "libero")
 # policy types served batched (`policies.lerobot`: act_batch, blocks of BLOCK trials); the others
 # one trial at a time per copy (--policy-instances)
 BATCHED_TYPES = ("diffusion",)
@@ -127,6 +138,58 @@ class LeRobotDir:
         """Refuse, in one line, a task whose observations are not the ones this policy declares
         (a camera it was not trained on, a state of another size, images of another size)."""
         self.check_adapter(adapter)
+        if adapter == "libero":
+            self._check_libero(options, task)
+        else:
+            self._check_metaworld(options, task)
+
+    def _check_libero(self, options: Mapping[str, Any], task: str) -> None:
+        rendered = bool(options.get("camera_obs", True))
+        cameras = [
+            f"{c}_image" for c in options.get("cameras", ["agentview", "robot0_eye_in_hand"])
+        ]
+        size = int(options.get("camera_size", LIBERO_CAMERA_SIZE))
+        features = {f"observation.images.{v}": k for k, v in LIBERO_CAMERAS.items()}
+        for name, ft in self.inputs.items():
+            if name == "observation.state" and ft.type == "STATE":
+                if ft.shape != (LIBERO_STATE_DIM,):
+                    raise EvalHarnessError(
+                        f"lerobot:{self.path} declares observation.state of shape"
+                        f" {list(ft.shape)}; LeRobot's LIBERO env gives [{LIBERO_STATE_DIM}] (the"
+                        " end effector's position and axis-angle, the two gripper joints)"
+                    )
+            elif name in features and ft.type == "VISUAL":
+                camera = features[name].removesuffix("_image")
+                if not rendered or features[name] not in cameras:
+                    raise EvalHarnessError(
+                        f"lerobot:{self.path} reads {name} (LIBERO's {camera} camera); task"
+                        f" {task} does not render it: set camera_obs = true and list"
+                        f' "{camera}" in cameras in the suite\'s options'
+                    )
+                want = (3, size, size)
+                if ft.shape != want:
+                    raise EvalHarnessError(
+                        f"lerobot:{self.path} declares {name} of shape {list(ft.shape)}; task"
+                        f" {task} renders {list(want)}: set camera_size = {ft.shape[-1]} in the"
+                        " suite's options"
+                        if len(ft.shape) == 3 and ft.shape[0] == 3 and ft.shape[1] == ft.shape[2]
+                        else f"lerobot:{self.path} declares {name} of shape {list(ft.shape)};"
+                        " LIBERO renders square RGB images (3, camera_size, camera_size)"
+                    )
+            else:
+                raise EvalHarnessError(
+                    f"lerobot:{self.path} declares input {name!r} ({ft.type},"
+                    f" {list(ft.shape)}), which LeRobot's LIBERO env does not provide (it gives"
+                    " observation.images.image, observation.images.image2 and observation.state)"
+                )
+        action = self.outputs.get("action")
+        if action is not None and action.shape != (LIBERO_ACTION_DIM,):
+            raise EvalHarnessError(
+                f"lerobot:{self.path} outputs actions of shape {list(action.shape)}; LIBERO"
+                f" takes {LIBERO_ACTION_DIM} (end-effector delta position and axis-angle, gripper)"
+            )
+
+    def _check_metaworld(self, options: Mapping[str, Any], task: str) -> None:
         from evalharness.suites.metaworld import camera_options, image_convention
 
         rendered, _, size = camera_options(options)
