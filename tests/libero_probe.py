@@ -7,6 +7,7 @@ in the main environment): env-level checks on real LIBERO envs, printed as one J
     <runtime python> -I tests/libero_probe.py cameras TASK SIZE|default|off STEPS [RESETS]
     <runtime python> -I tests/libero_probe.py raw-obs SCENARIO.toml OUT_DIR
     <runtime python> -I tests/libero_probe.py openpi-seeding TASK
+    <runtime python> -I tests/libero_probe.py lerobot-env TASK LEROBOT_SITE_PACKAGES STEPS
 """
 
 from __future__ import annotations
@@ -248,8 +249,99 @@ def openpi_seeding(task: str) -> dict:
     return out
 
 
+def _lerobot_libero_module(site: str):
+    """LeRobot's own ``lerobot/envs/libero.py`` (the LeRobot runtime's file, unmodified), run
+    here, on this runtime's LIBERO, robosuite, MuJoCo and NumPy: the LeRobot runtime has no
+    LIBERO, and LeRobot's package does not import here (its pandas is built for NumPy 2). The
+    module imports ``lerobot.processor`` only for the type alias ``RobotObservation`` (a dict),
+    which a stub provides; torch (for ``torch.load`` of the init states) comes from the LeRobot
+    runtime, after this runtime's packages on the path."""
+    import importlib.util
+    import types
+
+    sys.path.append(site)
+    package = types.ModuleType("lerobot")
+    package.__path__ = []
+    processor = types.ModuleType("lerobot.processor")
+    processor.RobotObservation = dict  # type: ignore[attr-defined]
+    sys.modules.update({"lerobot": package, "lerobot.processor": processor})
+    path = Path(site) / "lerobot" / "envs" / "libero.py"
+    spec = importlib.util.spec_from_file_location("lerobot.envs.libero", path)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def lerobot_env(task: str, site: str, steps: int) -> dict:
+    """LeRobot's LiberoEnv, built as lerobot-eval builds it (``create_libero_envs``: the task's
+    suite and index, the episode as ``episode_index``, ``obs_type = "pixels_agent_pos"``, its
+    default cameras and 256 x 256), reset with the trial's scene seed, against our adapter on the
+    same trial mapped by `libero_observation`: every leaf of the observation, after the reset
+    and after each of `steps` random actions given to both."""
+    from evalharness.policies.lerobot import libero_observation
+
+    module = _lerobot_libero_module(site)  # torch on the path first: LIBERO's benchmark needs it
+    from libero.libero import benchmark
+
+    suite_name = task_table()[task]["suite"]
+    libero_suite = benchmark.get_benchmark_dict()[suite_name]()
+    task_id = [t.name for t in libero_suite.tasks].index(task)
+    trial = plan([task], 2, 1, steps)[1]  # episode 1: init state 1
+    theirs = module.LiberoEnv(
+        task_suite=libero_suite, task_id=task_id, task_suite_name=suite_name,
+        episode_index=trial.key.episode, obs_type="pixels_agent_pos", render_mode="rgb_array",
+    )  # fmt: skip
+    ours = LiberoSuite().make_env(task, {"camera_obs": True})
+    their_obs, _ = theirs.reset(seed=trial.seeds.scene % 2**32)
+    our_obs = ours.reset(trial)
+    rng = np.random.default_rng(0)
+    frames: list = []
+
+    def leaves(tree, prefix=""):
+        for key, value in tree.items():
+            if isinstance(value, dict):
+                yield from leaves(value, f"{prefix}{key}.")
+            else:
+                yield f"{prefix}{key}", value
+
+    def compare(mine, reference) -> dict:
+        a, b = dict(leaves(mine)), dict(leaves(reference))
+        out = {"keys_equal": sorted(a) == sorted(b), "leaves": {}}
+        for key in sorted(set(a) | set(b)):
+            x, y = a.get(key), b.get(key)
+            if x is None or y is None:
+                out["leaves"][key] = [x is None and y is None, None, None]
+            else:
+                x, y = np.asarray(x), np.asarray(y)
+                out["leaves"][key] = [
+                    bool(x.shape == y.shape and x.dtype == y.dtype and np.array_equal(x, y)),
+                    list(y.shape),
+                    str(y.dtype),
+                ]
+        return out
+
+    frames.append(compare(libero_observation(our_obs), their_obs))
+    for _ in range(steps):
+        action = rng.uniform(-1, 1, 7)
+        their_obs, *_ = theirs.step(action)
+        frames.append(compare(libero_observation(ours.step(action).obs), their_obs))
+    result = {
+        "frames": frames,
+        "task": [theirs.task_description, ours.instruction],
+        "raw_keys": sorted(our_obs),
+        "agentview_spread": float(np.asarray(our_obs["agentview_image"]).std()),
+    }
+    theirs.close()
+    ours.close()
+    return result
+
+
 if __name__ == "__main__":
     mode, args = sys.argv[1], sys.argv[2:]
+    if mode == "lerobot-env":
+        print(json.dumps(lerobot_env(args[0], args[1], int(args[2]))))
+        sys.exit(0)
     if mode == "openpi-seeding":
         print(json.dumps(openpi_seeding(args[0])))
         sys.exit(0)
