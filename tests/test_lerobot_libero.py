@@ -230,6 +230,15 @@ def test_lerobot_libero_observation_is_lerobots_own_env(tmp_path):
     ours mapped by `libero_observation`, bit for bit, after the reset and after each step; the
     instruction is the env's task_description."""
     runtime = get_runtime("libero")
+    # why the probe loads LeRobot's file rather than its package: LeRobot's runtime has no
+    # LIBERO, and LeRobot's package does not import beside LIBERO's NumPy 1.26
+    assert not (LEROBOT.site_packages / "libero").exists()
+    plain = subprocess.run(
+        [str(runtime.python), "-I", "-c",
+         f"import sys; sys.path.append({str(LEROBOT.site_packages)!r}); import lerobot.envs.libero"],
+        capture_output=True, text=True, timeout=300, env=runtime.environ(),
+    )  # fmt: skip
+    assert plain.returncode != 0 and "pandas" in plain.stderr, plain.stderr[-2000:]
     proc = subprocess.run(
         [str(runtime.python), "-I", PROBE, "lerobot-env", TASK, str(LEROBOT.site_packages), "3"],
         capture_output=True,
