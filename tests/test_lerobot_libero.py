@@ -203,10 +203,11 @@ def test_a_lerobot_policy_on_libero_sees_lerobots_processed_observation(policy_d
     images = ["observation.images.image", "observation.images.image2"]
     assert {*images, "observation.state", "task"} <= set(got["keys"])
     assert "observation.robot_state" not in got["keys"]  # LiberoProcessorStep consumed it
-    assert got["task"] == ["pick up the alphabet soup and place it in the basket"]
-    assert got["shapes"]["observation.state"] == [1, 8]
+    # row 0 is the trial's (a diffusion policy's select_action runs on zero-padded blocks)
+    assert got["task"][0] == "pick up the alphabet soup and place it in the basket"
+    assert got["shapes"]["observation.state"][1:] == [8]
     for name in images:
-        assert got["shapes"][name] == [1, 3, SIZE, SIZE]
+        assert got["shapes"][name][1:] == [3, SIZE, SIZE]
     assert got["image_max_error"] < 1e-6  # our raw frame, rotated by LeRobot, normalised
     low, high = np.array(got["state_min"]), np.array(got["state_max"])
     expected = (np.array(got["state_expected"]) - low) / (high - low) * 2 - 1
@@ -283,14 +284,15 @@ def test_a_lerobot_policy_runs_a_libero_suite_alike_with_one_and_two_workers(
 ):
     """`run --policy lerobot:DIR --suite <LIBERO scenario>`: the simulator in the libero
     runtime's workers, the policy served by the LeRobot runtime; ok trials, the same outcomes
-    (to the final object distance) with 1 worker and with 2 workers and 2 policy instances;
-    the run file records both runtimes' versions."""
+    (to the final object distance) with 1 worker and with 2 workers (a diffusion policy is
+    served batched: the two workers' trials share its blocks); the run file records both
+    runtimes' versions."""
     suite = tmp_path / "lerobot-libero.toml"
     suite.write_text(SUITE)
     runs = {}
     for name, extra in (
         ("one", ["--workers", "1"]),
-        ("two", ["--workers", "2", "--policy-instances", "2"]),
+        ("two", ["--workers", "2"]),
     ):
         res = cli("run", "--policy", f"lerobot:{policy_dir}", "--suite", str(suite), "-o",
                   f"{name}.mcap", "--quiet", *extra, cwd=tmp_path)  # fmt: skip
