@@ -20,6 +20,7 @@ import pytest
 
 from evalharness.record.reader import read_run
 from evalharness.runtime import get_runtime
+from tests.test_lerobot import runtime_python
 
 ROOT = Path(__file__).resolve().parents[1]
 PROBE = str(Path(__file__).with_name("libero_probe.py"))
@@ -92,17 +93,6 @@ pre.save_pretrained(out)
 post.save_pretrained(out)
 print("saved", out)
 """
-
-
-def runtime_python(code: str, *args: str, timeout: float = 600) -> subprocess.CompletedProcess:
-    env = {**LEROBOT.environ(), "PYTHONPATH": str(ROOT), "MUJOCO_GL": "egl"}
-    return subprocess.run(
-        [str(LEROBOT.python), "-c", code, *args],
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-        env=env,
-    )
 
 
 @pytest.fixture(scope="module")
